@@ -1,0 +1,29 @@
+# Two entry points for a fresh machine with Python 3.11 and pip:
+#   make lab    installs the lab into .venv and opens JupyterLab on the notebooks
+#   make test   installs the lab into .venv and runs the whole test suite (smoke profile)
+PYTHON ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# Headless rendering everywhere; the test suite runs the smoke profile.
+export MUJOCO_GL ?= egl
+
+.PHONY: install lab test clean
+
+install: $(STAMP)
+
+$(STAMP): environment.txt pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"the lab needs Python 3.11, found {sys.version.split()[0]}; run make PYTHON=/path/to/python3.11"'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --disable-pip-version-check -q -r environment.txt
+	$(BIN)/python -m pip install --disable-pip-version-check -q --no-deps -e .
+	@touch $@
+
+lab: install
+	$(BIN)/jupyter lab notebooks/
+
+test: install
+	LAB_PROFILE=smoke $(BIN)/python -m pytest
+
+clean:
+	rm -rf $(VENV)
