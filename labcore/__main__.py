@@ -1,0 +1,146 @@
+"""Command line of the lab: ``python -m labcore {collect,evaluate,train-bc} ...``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+
+def write_json_atomic(path: str | os.PathLike, payload: dict) -> Path:
+    """Write JSON through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from labcore.datasets import save_dataset
+    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+
+    noises = args.noise if args.noise else [None]
+    specs = [PolicySpec.parse(args.policy, n) for n in noises]
+    # several noise levels make a heterogeneous dataset: episodes alternate between the behaviour policies
+    indices = [i % len(specs) for i in range(args.episodes)]
+    jobs = collection_jobs(args.env, args.episodes, args.seed, policy_indices=indices, max_episode_steps=args.max_steps)
+    print(f"collecting {args.episodes} episodes of {args.env} with {args.policy} (noise {noises}) on {args.workers or 'all'} workers")
+    episodes = run_jobs(jobs, specs, workers=args.workers, desc="collect")
+    policy_ids = [next(ep.policy_id for ep in episodes if ep.job.policy_index == k) for k in range(len(specs))]
+    record = {"kind": "collect", "env_id": args.env, "policy_ids": policy_ids, "policy_specs": [vars(s) for s in specs],
+              "seed": args.seed, "max_episode_steps": args.max_steps, "command": " ".join(["python -m labcore"] + sys.argv[1:])}
+    out = save_dataset(args.out, episodes, record, overwrite=args.overwrite)
+    for k, pid in enumerate(policy_ids):
+        own = [ep.succeeded for ep in episodes if ep.job.policy_index == k]
+        print(f"  {pid}: {len(own)} episodes, success rate {sum(own) / len(own):.1%}")
+    print(f"wrote {out} ({len(episodes)} episodes)")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from labcore.calibration import calibrate
+
+    result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers)
+    for target, sigma in result.targets.items():
+        print(f"target {float(target):.0%}: noise {sigma:.3f} -> measured again {result.verified[target]:.1%}")
+    write_json_atomic(args.out, dict(asdict(result), command=" ".join(["python -m labcore"] + sys.argv[1:])))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from labcore.rollouts import PolicySpec, evaluate
+
+    spec = PolicySpec.parse(args.policy, None)
+    print(f"evaluating {args.policy} on {args.env}: {args.seeds} seeds x {args.goals} goals, deterministic actions")
+    result = evaluate(args.env, spec, n_seeds=args.seeds, n_goals=args.goals, workers=args.workers, max_episode_steps=args.max_steps)
+    payload = dict(result.as_dict(), env_id=args.env, policy=args.policy, seeds=args.seeds, goals=args.goals,
+                   command=" ".join(["python -m labcore"] + sys.argv[1:]))
+    write_json_atomic(args.out, payload)
+    lo, hi = result.ci95
+    print(f"success {result.success_rate:.1%} (Wilson 95% {lo:.1%}-{hi:.1%}) over {result.episodes} episodes; mean return {result.mean_return:.1f}; wrote {args.out}")
+    return 0
+
+
+def cmd_train_bc(args: argparse.Namespace) -> int:
+    from labcore.bc import BCConfig, bc_training_record, train_bc
+    from labcore.datasets import load_dataset
+    from labcore.models import save_policy
+
+    data = load_dataset(args.data)
+    config = BCConfig(epochs=args.epochs, seed=args.seed)
+    policy, history = train_bc(data.episodes, config)
+    save_policy(policy, args.out, bc_training_record(config, history, str(args.data)))
+    print(f"wrote {args.out} (final MSE {history[-1]:.4f})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m labcore", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="record a policy-labelled Minari dataset")
+    p.add_argument("--env", required=True, help="environment id, e.g. metaworld/bin-picking-v3")
+    p.add_argument("--policy", required=True, help="'scripted' or a checkpoint path")
+    p.add_argument("--noise", type=float, nargs="+", default=None,
+                   help="Gaussian action noise std (scripted default 0; checkpoint default: its own std); several values mix behaviour policies")
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("evaluate", help="run the evaluation protocol and write a JSON result")
+    p.add_argument("--env", required=True)
+    p.add_argument("--policy", required=True, help="'scripted' or a checkpoint path")
+    p.add_argument("--seeds", type=int, required=True, help="benchmark seeds (each gives 50 goal configurations)")
+    p.add_argument("--goals", type=int, default=50)
+    p.add_argument("--out", required=True, help="result file (JSON)")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--max-steps", type=int, default=150)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("calibrate", help="find noise levels that give the scripted expert target success rates")
+    p.add_argument("--env", required=True)
+    p.add_argument("--targets", type=float, nargs="+", default=[0.5, 0.2])
+    p.add_argument("--noise-levels", type=float, nargs="+", default=[0.1, 0.3, 0.5, 0.7, 1.0, 1.4, 2.0, 3.0])
+    p.add_argument("--episodes", type=int, default=100, help="episodes per noise level")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="checkpoint file to write")
+    p.add_argument("--epochs", type=int, default=60)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_train_bc)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

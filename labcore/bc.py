@@ -1,0 +1,83 @@
+"""Behaviour cloning of the reference policy (the seed-2 recipe).
+
+Mean-squared error between the policy mean and the demonstrator's intended
+action ``clip(mu_expert(s))``, on successful demonstrations only; the log std
+stays fixed at -1 (MSE gives it no gradient). Adam, learning rate 3e-4, 60
+epochs, batch 256.
+
+For noise-free demonstrations the intended action is the executed one, as in
+the seed report. For demonstrations collected with action noise it is not: the
+stored behaviour mean is the expert's correction in a state the noise pushed it
+into, and learning it (as DART does) makes the clone robust to its own small
+errors. Both cases use the same target, read from the policy-label fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
+from labcore.rollouts import Episode
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Training settings for :func:`train_bc`."""
+
+    epochs: int = 60
+    """Passes over the demonstration steps."""
+    batch_size: int = 256
+    """Steps per gradient update."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    successful_only: bool = True
+    """Train only on episodes that succeeded."""
+    log_std: float = -1.0
+    """The fixed log standard deviation of the policy."""
+    seed: int = 0
+    """Seeds the initial weights and the minibatch order."""
+
+
+def demonstration_arrays(episodes: list[Episode], successful_only: bool, low: float = -1.0, high: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Stack ``(s_t, clip(mu_t))`` of the chosen episodes: ``obs [N, obs_dim]``, ``targets [N, act_dim]``."""
+    chosen = [ep for ep in episodes if ep.succeeded or not successful_only]
+    if not chosen:
+        raise ValueError("no demonstrations to train on (no episode succeeded); collect more or set successful_only=False.")
+    targets = np.concatenate([np.clip(ep.action_mean, low, high) for ep in chosen])
+    return np.concatenate([ep.observations[:-1] for ep in chosen]), targets
+
+
+def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: bool = True) -> tuple[GaussianMLPPolicy, list[float]]:
+    """Fit a :class:`GaussianMLPPolicy` by MSE; returns the policy and the mean loss of each epoch."""
+    from tqdm.auto import tqdm
+
+    obs, actions = demonstration_arrays(episodes, config.successful_only)
+    generator = torch.Generator().manual_seed(config.seed)
+    torch.manual_seed(config.seed)
+    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=obs.shape[1], act_dim=actions.shape[1], init_log_std=config.log_std))
+    optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    obs_t, act_t = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(actions, dtype=torch.float32)
+    history = []
+    bar = tqdm(range(config.epochs), desc=f"BC on {len(obs)} steps", disable=not progress)
+    for _ in bar:
+        order = torch.randperm(len(obs_t), generator=generator)
+        total = 0.0
+        for k in range(0, len(order), config.batch_size):
+            idx = order[k:k + config.batch_size]
+            loss = (policy.mean(obs_t[idx]) - act_t[idx]).pow(2).sum(-1).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total += loss.item() * len(idx)
+        history.append(total / len(order))
+        bar.set_postfix(mse=f"{history[-1]:.4f}")
+    policy.eval()
+    return policy, history
+
+
+def bc_training_record(config: BCConfig, history: list[float], source: str) -> dict:
+    """What a checkpoint records about its training."""
+    return {"method": "bc", "config": asdict(config), "final_mse": history[-1] if history else None, "data": source}

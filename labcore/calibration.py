@@ -1,0 +1,58 @@
+"""Choosing action-noise levels that give a behaviour policy a target success rate.
+
+The PPL experiments use a *homogeneous* dataset (one behaviour policy of about
+50% success) and a *heterogeneous* one (a mix of about 20% and 50%). For a
+scripted expert with Gaussian action noise, success falls as the noise grows;
+we measure success on a grid of noise levels, make the curve monotone
+(a running minimum, since sampling error can make it wiggle), and read off the
+noise level where it crosses each target by linear interpolation. A fresh set
+of episodes at the chosen level then checks the rate it actually gives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+
+
+def success_rate(env_id: str, noise_std: float, n_episodes: int, seed: int, workers: int | None = None, progress: bool = False) -> float:
+    """Share of ``n_episodes`` noisy scripted episodes that succeed."""
+    jobs = collection_jobs(env_id, n_episodes, seed)
+    episodes = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=workers, desc=f"noise {noise_std:g}", progress=progress)
+    return float(np.mean([ep.succeeded for ep in episodes]))
+
+
+def noise_for_target(noise_levels: np.ndarray, rates: np.ndarray, target: float) -> float:
+    """Noise level where the (monotone) success curve crosses ``target``, by linear interpolation."""
+    noise_levels, rates = np.asarray(noise_levels, float), np.asarray(rates, float)
+    if noise_levels.ndim != 1 or noise_levels.shape != rates.shape or np.any(np.diff(noise_levels) <= 0):
+        raise ValueError("noise_levels must be increasing and match rates in length.")
+    monotone = np.minimum.accumulate(rates)
+    if not (monotone[-1] <= target <= monotone[0]):
+        raise ValueError(f"target {target} lies outside the measured success range [{monotone[-1]:.2f}, {monotone[0]:.2f}]; widen the grid.")
+    # np.interp needs increasing x: interpolate noise as a function of (reversed) success
+    return float(np.interp(target, monotone[::-1], noise_levels[::-1]))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    env_id: str
+    noise_levels: list[float]
+    rates: list[float]
+    episodes_per_level: int
+    targets: dict[str, float]
+    """Target success rate -> chosen noise level."""
+    verified: dict[str, float]
+    """Target -> success rate measured again at the chosen level, on new episodes."""
+
+
+def calibrate(env_id: str, targets: list[float], noise_levels: list[float], n_episodes: int, seed: int, workers: int | None = None) -> Calibration:
+    from tqdm.auto import tqdm
+
+    rates = [success_rate(env_id, s, n_episodes, seed, workers) for s in tqdm(noise_levels, desc=f"calibrating {env_id}")]
+    chosen = {f"{t:g}": noise_for_target(np.array(noise_levels), np.array(rates), t) for t in targets}
+    verified = {k: success_rate(env_id, s, n_episodes, seed + 1, workers) for k, s in chosen.items()}
+    return Calibration(env_id, list(map(float, noise_levels)), rates, n_episodes, chosen, verified)

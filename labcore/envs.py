@@ -1,0 +1,205 @@
+"""One factory for every simulator the lab uses, addressed by id.
+
+``metaworld/<task>`` (e.g. ``metaworld/bin-picking-v3``)
+    Meta-World 3 (MuJoCo). ``benchmark_seed`` selects the set of 50 goal
+    configurations ``metaworld.MT1(task, seed=benchmark_seed)`` draws, ``goal``
+    picks one of them (0..49) and freezes it, so ``reset`` restores it.
+    Episodes are cut at ``max_episode_steps`` (150 by default, as in the seed
+    report). Observations are 39-d, actions 4-d in [-1, 1].
+``dmc/<domain>-<task>`` (e.g. ``dmc/point_mass-easy``)
+    The dm_control suite behind a gymnasium interface: the observation dict is
+    flattened in key order, ``goal`` seeds the task's initial-state sampler.
+    dm_control has no success flag; ``info["success"]`` is set when the step's
+    reward reaches ``success_reward`` = 0.9 (point_mass pays about 1 inside the
+    target, slightly less when the control effort is large).
+``robosuite/<task>``
+    Reserved for the Robosuite issue; not available yet.
+
+Every environment returned is a ``gymnasium.Env`` whose ``info`` has
+``success`` on every step and which exposes the raw MuJoCo ``MjModel`` and
+``MjData`` through :func:`mujoco_handles`. An unknown id, or a simulator whose
+package is missing, raises an error that lists the valid ids or the fix.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+METAWORLD_PREFIX, DMC_PREFIX, ROBOSUITE_PREFIX = "metaworld/", "dmc/", "robosuite/"
+#: The Meta-World tasks the lab's experiments use (the seed report's two and the PPL paper's six).
+LAB_METAWORLD_TASKS = (
+    "bin-picking-v3", "peg-insert-side-v3", "button-press-v3", "door-open-v3",
+    "drawer-open-v3", "plate-slide-v3", "sweep-into-v3",
+)
+DEFAULT_MAX_EPISODE_STEPS = 150
+GOALS_PER_SEED = 50
+
+
+class UnknownEnvironmentError(ValueError):
+    """Raised for an environment id the factory does not know."""
+
+
+def _require(module: str, package: str):
+    try:
+        return __import__(module)
+    except ImportError as err:  # pragma: no cover - depends on the installation
+        raise ImportError(
+            f"the simulator package '{package}' is not installed; install the lab's pinned stack with "
+            f"`pip install -r environment.txt` (it pins {package})."
+        ) from err
+
+
+@functools.lru_cache(maxsize=None)
+def metaworld_task_names() -> tuple[str, ...]:
+    """All Meta-World v3 task names."""
+    metaworld = _require("metaworld", "metaworld")
+    return tuple(sorted(metaworld.ALL_V3_ENVIRONMENTS))
+
+
+@functools.lru_cache(maxsize=None)
+def dmc_task_names() -> tuple[str, ...]:
+    """All dm_control suite ``domain-task`` names."""
+    _require("dm_control", "dm-control")
+    from dm_control import suite
+
+    return tuple(f"{d}-{t}" for d, t in suite.ALL_TASKS)
+
+
+def valid_env_ids() -> list[str]:
+    """Every id :func:`make_env` accepts."""
+    return [METAWORLD_PREFIX + t for t in metaworld_task_names()] + [DMC_PREFIX + t for t in dmc_task_names()]
+
+
+def _unknown(env_id: str, hint: str) -> UnknownEnvironmentError:
+    examples = ", ".join(METAWORLD_PREFIX + t for t in LAB_METAWORLD_TASKS) + ", dmc/point_mass-easy"
+    return UnknownEnvironmentError(
+        f"unknown environment id {env_id!r}: {hint}. Ids look like 'metaworld/<task>' or 'dmc/<domain>-<task>'; "
+        f"the lab uses {examples}. `labcore.envs.valid_env_ids()` lists all {len(valid_env_ids())}."
+    )
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Everything needed to rebuild an environment in another process."""
+
+    env_id: str
+    """Factory id, e.g. ``metaworld/bin-picking-v3``."""
+    goal: int = 0
+    """Goal configuration (Meta-World: 0..49 within the benchmark seed)."""
+    benchmark_seed: int = 0
+    """Meta-World: the seed of ``MT1`` that draws the 50 goal configurations."""
+    max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS
+    """Episode length before truncation."""
+
+
+@functools.lru_cache(maxsize=32)
+def _metaworld_benchmark(task: str, benchmark_seed: int):
+    import metaworld
+
+    return metaworld.MT1(task, seed=benchmark_seed)
+
+
+class MetaWorldSuccess(gym.Wrapper):
+    """Casts Meta-World's ``info['success']`` (a float) to ``bool``."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["success"] = bool(info.get("success", 0.0) > 0.5)
+        return obs, float(reward), terminated, truncated, info
+
+
+class DMControlEnv(gym.Env):
+    """A dm_control suite task as a gymnasium environment (flat float64 observations)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, domain: str, task: str, goal: int, success_reward: float = 0.9):
+        from dm_control import suite
+
+        self._domain, self._task, self._goal = domain, task, goal
+        self._env = suite.load(domain, task, task_kwargs={"random": np.random.RandomState(goal)})
+        self._success_reward = success_reward
+        spec = self._env.action_spec()
+        self.action_space = gym.spaces.Box(spec.minimum.astype(np.float32), spec.maximum.astype(np.float32), dtype=np.float32)
+        size = sum(int(np.prod(v.shape)) for v in self._env.observation_spec().values())
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float64)
+
+    @staticmethod
+    def _flat(observation) -> np.ndarray:
+        return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in observation.values()])
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            from dm_control import suite
+
+            self._env = suite.load(self._domain, self._task, task_kwargs={"random": np.random.RandomState(seed)})
+        step = self._env.reset()
+        return self._flat(step.observation), {"success": False}
+
+    def step(self, action):
+        step = self._env.step(np.asarray(action, dtype=np.float64))
+        reward = float(step.reward or 0.0)
+        info = {"success": reward >= self._success_reward}
+        return self._flat(step.observation), reward, False, bool(step.last()), info
+
+    @property
+    def physics(self):
+        return self._env.physics
+
+
+def check_env_id(env_id: str) -> tuple[str, str]:
+    """Split a valid id into ``(simulator, name)``; raise :class:`UnknownEnvironmentError` otherwise."""
+    if not isinstance(env_id, str):
+        raise TypeError(f"env_id must be a string like 'metaworld/bin-picking-v3'; got {type(env_id).__name__}.")
+    if env_id.startswith(METAWORLD_PREFIX):
+        task = env_id[len(METAWORLD_PREFIX):]
+        _require("metaworld", "metaworld")
+        if task not in metaworld_task_names():
+            raise _unknown(env_id, f"Meta-World has no task {task!r}")
+        return "metaworld", task
+    if env_id.startswith(DMC_PREFIX):
+        name = env_id[len(DMC_PREFIX):]
+        _require("dm_control", "dm-control")
+        if name not in dmc_task_names():
+            raise _unknown(env_id, f"the dm_control suite has no task {name!r}")
+        return "dmc", name
+    if env_id.startswith(ROBOSUITE_PREFIX):
+        raise _unknown(env_id, "Robosuite environments are not wired into the factory yet")
+    raise _unknown(env_id, "the prefix is not one of metaworld/, dmc/")
+
+
+def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS) -> gym.Env:
+    """Build the environment ``env_id`` with a fixed goal configuration; see the module docstring."""
+    simulator, name = check_env_id(env_id)
+    if max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be at least 1; got {max_episode_steps}.")
+    if simulator == "metaworld":
+        task = name
+        if not (0 <= goal < GOALS_PER_SEED):
+            raise ValueError(f"Meta-World goal must lie in 0..{GOALS_PER_SEED - 1}; got {goal}.")
+        benchmark = _metaworld_benchmark(task, int(benchmark_seed))
+        env = benchmark.train_classes[task]()
+        env.set_task(benchmark.train_tasks[goal])
+        env.max_path_length = max(env.max_path_length, max_episode_steps)
+        return gym.wrappers.TimeLimit(MetaWorldSuccess(env), max_episode_steps=max_episode_steps)
+    domain, task = name.split("-", 1)
+    return gym.wrappers.TimeLimit(DMControlEnv(domain, task, goal), max_episode_steps=max_episode_steps)
+
+
+def make_env_from_spec(spec: EnvSpec) -> gym.Env:
+    return make_env(spec.env_id, goal=spec.goal, benchmark_seed=spec.benchmark_seed, max_episode_steps=spec.max_episode_steps)
+
+
+def mujoco_handles(env: gym.Env):
+    """The raw ``(mujoco.MjModel, mujoco.MjData)`` behind any factory environment (for visualisation)."""
+    base = env.unwrapped
+    if isinstance(base, DMControlEnv):
+        return base.physics.model.ptr, base.physics.data.ptr
+    if hasattr(base, "model") and hasattr(base, "data"):
+        return base.model, base.data
+    raise TypeError(f"{type(base).__name__} exposes no MuJoCo model and data")

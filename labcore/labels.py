@@ -1,0 +1,176 @@
+"""Segments, preference labels and the B-Pref scripted teachers.
+
+Three ways to label a pair:
+
+* the **seed-2 rule** over whole episodes: success beats failure; between two
+  successes the higher discounted return (gamma 0.99) wins; two failures tie;
+* **segment return**: the segment with the higher sum of rewards wins;
+* the **B-Pref teachers** (Lee et al. 2021), scripted stand-ins for people:
+  ``stochastic`` (Bradley-Terry with rationality ``beta``), ``mistake`` (flip
+  with probability ``epsilon``), ``skip`` (no answer when both segments are
+  poor), ``equal`` (a tie when the returns are close), ``myopic`` (later steps
+  weigh more, ``gamma^(H-1-t)``), composable in one :class:`Teacher`.
+
+Scales. Meta-World segment returns are in the hundreds, so a raw ``beta = 1``
+would be an oracle in all but name. Here ``beta`` and both thresholds are
+relative to the batch's mean absolute segment return ``R_bar``: the teacher
+prefers ``a`` with probability ``sigmoid(beta (R_a - R_b) / R_bar)``, skips
+when ``max(R_a, R_b) < skip_fraction * R_bar`` and ties when
+``|R_a - R_b| < equal_fraction * R_bar``. The original B-Pref code squares
+its mistake rate by accident after the first labelling session; here every
+parameter is read, never modified, so the rate is what it says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import expit
+
+from labcore.datasets import PreferencePair
+from labcore.rollouts import Episode
+
+
+def seed2_episode_pairs(episodes: list[Episode], pairs_per_episode: int, rng: np.random.Generator, gamma: float = 0.99) -> list[PreferencePair]:
+    """Whole-episode pairs labelled by the seed-2 rule; each episode is paired with ``pairs_per_episode`` random others."""
+    if len(episodes) < 2:
+        raise ValueError("need at least two episodes to make pairs.")
+    pairs = []
+    for i, ep in enumerate(episodes):
+        others = rng.choice(np.delete(np.arange(len(episodes)), i), size=min(pairs_per_episode, len(episodes) - 1), replace=False)
+        for j in others:
+            other = episodes[int(j)]
+            label = seed2_label(ep, other, gamma)
+            pairs.append(PreferencePair(ep.episode_id, 0, len(ep), other.episode_id, 0, len(other), label))
+    return pairs
+
+
+def seed2_label(a: Episode, b: Episode, gamma: float = 0.99) -> float:
+    """1 if ``a`` is preferred, 0 if ``b``, 0.5 for a tie (both failed, or equal returns)."""
+    if a.succeeded != b.succeeded:
+        return 1.0 if a.succeeded else 0.0
+    if not a.succeeded:
+        return 0.5
+    ra, rb = a.discounted_return(gamma), b.discounted_return(gamma)
+    return 1.0 if ra > rb else 0.0 if ra < rb else 0.5
+
+
+@dataclass(frozen=True)
+class SegmentPairs:
+    """Random pairs of equal-length segments and their per-step rewards."""
+
+    episode: np.ndarray
+    """Episode index of each side, ``[P, 2]``."""
+    start: np.ndarray
+    """First step of each side, ``[P, 2]``; segments cover ``[start, start + length)``."""
+    length: int
+    rewards: np.ndarray
+    """Per-step rewards, ``[P, 2, length]``."""
+
+    def to_pairs(self, episodes: list[Episode], labels: np.ndarray, keep: np.ndarray | None = None) -> list[PreferencePair]:
+        keep = np.ones(len(labels), bool) if keep is None else keep
+        out = []
+        for k in np.flatnonzero(keep):
+            (ea, eb), (sa, sb) = self.episode[k], self.start[k]
+            out.append(PreferencePair(episodes[ea].episode_id, int(sa), int(sa) + self.length,
+                                      episodes[eb].episode_id, int(sb), int(sb) + self.length, float(labels[k])))
+        return out
+
+
+def sample_segment_pairs(episodes: list[Episode], n_pairs: int, length: int, rng: np.random.Generator) -> SegmentPairs:
+    """Draw ``n_pairs`` pairs of segments of ``length`` steps from distinct episodes."""
+    lengths = np.array([len(ep) for ep in episodes])
+    eligible = np.flatnonzero(lengths >= length)
+    if len(eligible) < 2:
+        raise ValueError(f"need two episodes with at least {length} steps; have {len(eligible)}.")
+    ep = np.stack([rng.choice(eligible, size=2, replace=False) for _ in range(n_pairs)])
+    start = rng.integers(0, lengths[ep] - length + 1)
+    rewards = np.stack([[episodes[e].rewards[s:s + length] for e, s in zip(ep[k], start[k])] for k in range(n_pairs)])
+    return SegmentPairs(episode=ep, start=start, length=length, rewards=rewards)
+
+
+def return_labels(returns: np.ndarray) -> np.ndarray:
+    """Oracle labels from segment returns ``[P, 2]``: 1, 0, or 0.5 on an exact tie."""
+    return np.where(returns[:, 0] > returns[:, 1], 1.0, np.where(returns[:, 0] < returns[:, 1], 0.0, 0.5))
+
+
+@dataclass(frozen=True)
+class Teacher:
+    """A B-Pref scripted teacher; the defaults are the oracle."""
+
+    beta: float = np.inf
+    """Rationality: ``P(a > b) = sigmoid(beta (R_a - R_b) / R_bar)``; ``inf`` answers deterministically."""
+    mistake: float = 0.0
+    """Probability of flipping the answer."""
+    skip_fraction: float = 0.0
+    """Skip the query when ``max(R_a, R_b) < skip_fraction * R_bar``."""
+    equal_fraction: float = 0.0
+    """Answer 'equal' (0.5) when ``|R_a - R_b| < equal_fraction * R_bar``."""
+    myopic_gamma: float = 1.0
+    """Weight step ``t`` of an ``H``-step segment by ``myopic_gamma^(H-1-t)``."""
+
+    def __post_init__(self) -> None:
+        if not (self.beta > 0):
+            raise ValueError(f"beta must be > 0 (inf for a deterministic teacher); got {self.beta}.")
+        if not (0 <= self.mistake <= 1):
+            raise ValueError(f"mistake is a probability; got {self.mistake}.")
+        if self.skip_fraction < 0 or self.equal_fraction < 0 or not (0 < self.myopic_gamma <= 1):
+            raise ValueError("skip_fraction and equal_fraction must be >= 0 and myopic_gamma in (0, 1].")
+
+    def label(self, rewards: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Answer queries ``rewards [P, 2, H]``; returns ``(labels [P], answered [P] bool)``.
+
+        Skipped queries have ``answered = False`` (and label NaN).
+        """
+        rewards = np.asarray(rewards, dtype=np.float64)
+        if rewards.ndim != 3 or rewards.shape[1] != 2:
+            raise ValueError(f"rewards must be [pairs, 2, steps]; got {rewards.shape}.")
+        H = rewards.shape[2]
+        weights = self.myopic_gamma ** (H - 1 - np.arange(H))
+        R = (rewards * weights).sum(-1)  # [P, 2]
+        scale = np.mean(np.abs(R)) or 1.0
+        if np.isinf(self.beta):
+            labels = return_labels(R)
+        else:
+            labels = (rng.random(len(R)) < expit(self.beta * (R[:, 0] - R[:, 1]) / scale)).astype(np.float64)
+        flip = rng.random(len(R)) < self.mistake
+        labels = np.where(flip, 1.0 - labels, labels)
+        labels = np.where(np.abs(R[:, 0] - R[:, 1]) < self.equal_fraction * scale, 0.5, labels)
+        answered = R.max(axis=1) >= self.skip_fraction * scale
+        return np.where(answered, labels, np.nan), answered
+
+
+#: The B-Pref presets.
+TEACHERS = {
+    "oracle": Teacher(),
+    "stochastic": Teacher(beta=1.0),
+    "mistake": Teacher(mistake=0.1),
+    "skip": Teacher(skip_fraction=0.1),
+    "equal": Teacher(equal_fraction=0.1),
+    "myopic": Teacher(myopic_gamma=0.9),
+}
+
+
+@dataclass(frozen=True)
+class TeacherReport:
+    """How a teacher's answers compare with the true ordering of segment returns."""
+
+    agreement: float
+    """Share of answered, non-tied answers that agree with the true (strict) return order."""
+    tie_share: float
+    """Share of answered queries labelled 0.5."""
+    skip_share: float
+    """Share of queries skipped."""
+
+
+def teacher_report(teacher: Teacher, pairs: SegmentPairs, rng: np.random.Generator) -> TeacherReport:
+    """Ask ``teacher`` every query in ``pairs`` and score it against the undiscounted segment returns."""
+    labels, answered = teacher.label(pairs.rewards, rng)
+    truth = return_labels(pairs.rewards.sum(-1))
+    decided = answered & (labels != 0.5) & (truth != 0.5)
+    return TeacherReport(
+        agreement=float(np.mean(labels[decided] == truth[decided])) if decided.any() else float("nan"),
+        tie_share=float(np.mean(labels[answered] == 0.5)) if answered.any() else float("nan"),
+        skip_share=float(1 - answered.mean()),
+    )

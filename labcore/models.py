@@ -1,0 +1,160 @@
+"""The reference policy class shared by every objective: a Gaussian MLP.
+
+``obs -> Linear -> LayerNorm -> ReLU -> Linear -> LayerNorm -> ReLU -> Linear -> mean``
+(39-256-256-4 on Meta-World), with a state-independent log standard deviation
+that is either fixed (a buffer) or learned (a parameter). The mean head is
+linear, without tanh, as in the seed report: the mean may leave the action box,
+and the simulator receives the clipped action.
+
+Log-probabilities are returned per step, ``[batch, T]``; reducing them to a
+trajectory score is an explicit choice (:func:`reduce_steps`, ``sum`` or
+``mean``) because it changes DPO's behaviour a great deal.
+
+Checkpoints are single files written atomically (temporary file, then rename)
+holding the weights, the config and the library version.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+import labcore
+
+CHECKPOINT_FORMAT = "labcore.gaussian_mlp/1"
+
+
+@dataclass(frozen=True)
+class GaussianMLPConfig:
+    """Architecture of :class:`GaussianMLPPolicy`."""
+
+    obs_dim: int = 39
+    """Observation size (39 on Meta-World)."""
+    act_dim: int = 4
+    """Action size (4 on Meta-World)."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths, each followed by LayerNorm and ReLU."""
+    init_log_std: float = -1.0
+    """Initial (or fixed) log standard deviation of every action dimension."""
+    learn_log_std: bool = False
+    """Train the log std (a parameter) or keep it fixed (a buffer)."""
+
+
+class GaussianMLPPolicy(nn.Module):
+    """``pi_theta(a|s) = N(a; mu_theta(s), diag(exp(2 log_std)))``."""
+
+    def __init__(self, config: GaussianMLPConfig = GaussianMLPConfig()):
+        super().__init__()
+        self.config = config
+        layers: list[nn.Module] = []
+        width = config.obs_dim
+        for h in config.hidden:
+            layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, config.act_dim))
+        self.mean_net = nn.Sequential(*layers)
+        log_std = torch.full((config.act_dim,), float(config.init_log_std))
+        if config.learn_log_std:
+            self.log_std = nn.Parameter(log_std)
+        else:
+            self.register_buffer("log_std", log_std)
+
+    def _check_obs(self, obs: torch.Tensor) -> None:
+        if obs.shape[-1] != self.config.obs_dim:
+            raise ValueError(f"observations must end in obs_dim = {self.config.obs_dim}; got shape {tuple(obs.shape)}.")
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs: [..., obs_dim]`` -> ``mu: [..., act_dim]``."""
+        self._check_obs(obs)
+        return self.mean_net(obs)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Per-step ``log pi(a_t|s_t)``: ``obs [..., obs_dim]``, ``actions [..., act_dim]`` -> ``[...]`` (e.g. ``[batch, T]``)."""
+        self._check_obs(obs)
+        if actions.shape[-1] != self.config.act_dim or actions.shape[:-1] != obs.shape[:-1]:
+            raise ValueError(f"actions {tuple(actions.shape)} must match observations {tuple(obs.shape)} with act_dim = {self.config.act_dim}.")
+        mu = self.mean(obs)
+        z = (actions - mu) * torch.exp(-self.log_std)
+        return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    @torch.no_grad()
+    def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Behaviour-policy interface (numpy in, numpy out) used by rollouts."""
+        mu = self.mean(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
+        return mu.numpy().astype(np.float64), torch.exp(self.log_std).expand_as(mu).numpy().astype(np.float64)
+
+    @property
+    def policy_id(self) -> str:
+        return f"gaussian_mlp/{getattr(self, '_source', 'in-memory')}"
+
+
+def reduce_steps(logp: torch.Tensor, reduction: Literal["sum", "mean"], mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Trajectory log-probability from per-step values: ``logp [batch, T]`` -> ``[batch]``.
+
+    ``sum`` gives ``log pi(tau) = sum_t log pi(a_t|s_t)``; ``mean`` divides by
+    the number of (unmasked) steps, as the seed report's DPO did.
+    """
+    if logp.ndim != 2:
+        raise ValueError(f"logp must be [batch, T]; got shape {tuple(logp.shape)}.")
+    if mask is None:
+        mask = torch.ones_like(logp)
+    total = (logp * mask).sum(-1)
+    if reduction == "sum":
+        return total
+    if reduction == "mean":
+        return total / mask.sum(-1).clamp_min(1)
+    raise ValueError(f"reduction must be 'sum' or 'mean'; got {reduction!r}.")
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, then rename: never a half-written checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def save_policy(policy: GaussianMLPPolicy, path: str | os.PathLike, training: dict | None = None) -> Path:
+    """Write a checkpoint: format tag, library version, architecture, weights, and the training config."""
+    return atomic_torch_save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "labcore_version": labcore.__version__,
+            "config": asdict(policy.config),
+            "state_dict": policy.state_dict(),
+            "training": training or {},
+        },
+        path,
+    )
+
+
+def load_policy(path: str | os.PathLike) -> GaussianMLPPolicy:
+    """Read a checkpoint written by :func:`save_policy`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}; train one with labcore.bc or pass 'scripted'.")
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a labcore policy checkpoint (expected format {CHECKPOINT_FORMAT!r}).")
+    config = dict(blob["config"])
+    config["hidden"] = tuple(config["hidden"])
+    policy = GaussianMLPPolicy(GaussianMLPConfig(**config))
+    policy.load_state_dict(blob["state_dict"])
+    policy.eval()
+    policy._source = path.name
+    return policy

@@ -1,0 +1,18 @@
+"""Where the lab writes what it makes: ``runs/`` at the top of the checkout, or ``$LAB_RUNS_DIR``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ASSETS_DIR = REPO_ROOT / "assets"
+RESULTS_DIR = ASSETS_DIR / "results"
+
+
+def runs_dir(*parts: str) -> Path:
+    """A folder under the runs directory (created); ``runs_dir('02_data')``."""
+    root = Path(os.environ.get("LAB_RUNS_DIR", REPO_ROOT / "runs"))
+    path = root.joinpath(*parts)
+    path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -1,0 +1,301 @@
+"""Rolling out behaviour policies: single episodes, parallel collection, and the evaluation protocol.
+
+Every episode is described by an :class:`EpisodeJob` (environment spec, episode
+seed, which policy) so that it can run in any worker process and give the same
+result: the episode seed drives both ``env.reset(seed=...)`` and the
+``numpy.random.Generator`` of the action noise. Workers are processes
+(``concurrent.futures``), one per core by default; each keeps its environments
+and policies alive between jobs, because building a Meta-World benchmark costs
+about 0.7 s.
+
+Evaluation follows the seed report: deterministic actions (the mean), every
+goal of ``n_seeds`` benchmark seeds x 50 goals, success if any step succeeds;
+the 95% interval is Wilson's (``scipy.stats.binomtest``), which stays sensible at
+0% and 100%, unlike the normal approximation.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from typing import Literal, Sequence
+
+import numpy as np
+
+from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec
+from labcore.policies import BehaviourPolicy, sample_action, scripted_policy
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A behaviour policy that a worker process can rebuild."""
+
+    kind: Literal["scripted", "checkpoint"]
+    """``scripted``: the task's scripted expert; ``checkpoint``: a saved Gaussian MLP."""
+    noise_std: float | None = None
+    """Gaussian action noise; for a checkpoint, ``None`` keeps the policy's own std."""
+    checkpoint: str | None = None
+    """Path of the checkpoint (``kind == 'checkpoint'``)."""
+
+    @staticmethod
+    def parse(text: str, noise_std: float | None = None) -> "PolicySpec":
+        """``'scripted'`` or a checkpoint path, as given on the command line."""
+        if text == "scripted":
+            return PolicySpec("scripted", 0.0 if noise_std is None else noise_std)
+        if not os.path.isfile(text):
+            raise FileNotFoundError(f"policy {text!r} is neither 'scripted' nor an existing checkpoint file.")
+        return PolicySpec("checkpoint", noise_std, os.path.abspath(text))
+
+    def build(self, env_id: str) -> BehaviourPolicy:
+        if self.kind == "scripted":
+            return scripted_policy(env_id, self.noise_std or 0.0)
+        if self.kind == "checkpoint":
+            from labcore.models import load_policy
+
+            policy = load_policy(self.checkpoint)
+            return policy if self.noise_std is None else WithFixedStd(policy, self.noise_std)
+        raise ValueError(f"unknown policy kind {self.kind!r}; use 'scripted' or 'checkpoint'.")
+
+
+class WithFixedStd:
+    """A policy's mean with a different, fixed noise scale."""
+
+    def __init__(self, policy: BehaviourPolicy, noise_std: float):
+        self.policy, self.noise_std = policy, float(noise_std)
+        self.policy_id = f"{policy.policy_id}/noise={self.noise_std:g}"
+
+    def action_distribution(self, obs):
+        mean, _ = self.policy.action_distribution(obs)
+        return mean, np.full_like(mean, self.noise_std)
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to run."""
+
+    env: EnvSpec
+    """Environment and goal configuration."""
+    seed: int
+    """Episode seed: resets the environment and seeds the action noise."""
+    policy_index: int = 0
+    """Index into the list of policy specs (heterogeneous datasets mix several)."""
+    deterministic: bool = False
+    """Act with the mean (evaluation) instead of sampling."""
+
+
+@dataclass
+class Episode:
+    """A recorded episode with its policy-label fields (``T`` steps)."""
+
+    observations: np.ndarray
+    """``[T+1, obs_dim]``: the reset observation, then one per step."""
+    actions: np.ndarray
+    """Executed (clipped) actions, ``[T, act_dim]``."""
+    sampled_actions: np.ndarray
+    """The Gaussian samples before clipping, ``[T, act_dim]``."""
+    action_mean: np.ndarray
+    """Behaviour policy mean, ``[T, act_dim]``."""
+    action_std: np.ndarray
+    """Behaviour policy std, ``[T, act_dim]``."""
+    log_prob: np.ndarray
+    """``log mu(sampled_t | s_t)`` under the behaviour policy, ``[T]``."""
+    rewards: np.ndarray
+    """``[T]``."""
+    terminations: np.ndarray
+    """``[T]`` (bool)."""
+    truncations: np.ndarray
+    """``[T]`` (bool)."""
+    success: np.ndarray
+    """``info['success']`` per step, ``[T]`` (bool)."""
+    policy_id: str
+    """The behaviour policy's label."""
+    job: EpisodeJob
+    """How to reproduce the episode."""
+    episode_id: int = -1
+    """Position in its dataset (set when stored)."""
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def succeeded(self) -> bool:
+        return bool(self.success.any())
+
+    def discounted_return(self, gamma: float = 0.99) -> float:
+        return float(np.sum(self.rewards * gamma ** np.arange(len(self.rewards))))
+
+
+def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob) -> Episode:
+    """Roll out one episode of ``policy`` in ``env`` as ``job`` describes."""
+    rng = np.random.default_rng(job.seed)
+    obs, _ = env.reset(seed=job.seed)
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    observations, records, rewards, terms, truncs, success = [np.asarray(obs, np.float64)], [], [], [], [], []
+    while True:
+        step = sample_action(policy, obs, rng, low, high, deterministic=job.deterministic)
+        obs, reward, terminated, truncated, info = env.step(step.executed.astype(env.action_space.dtype))
+        observations.append(np.asarray(obs, np.float64))
+        records.append(step)
+        rewards.append(reward)
+        terms.append(terminated)
+        truncs.append(truncated)
+        success.append(bool(info.get("success", False)))
+        if terminated or truncated:
+            break
+    return Episode(
+        observations=np.stack(observations),
+        actions=np.stack([r.executed for r in records]),
+        sampled_actions=np.stack([r.sampled for r in records]),
+        action_mean=np.stack([r.mean for r in records]),
+        action_std=np.stack([r.std for r in records]),
+        log_prob=np.array([r.log_prob for r in records]),
+        rewards=np.array(rewards, dtype=np.float64),
+        terminations=np.array(terms, dtype=bool),
+        truncations=np.array(truncs, dtype=bool),
+        success=np.array(success, dtype=bool),
+        policy_id=policy.policy_id,
+        job=job,
+    )
+
+
+# Per-process caches: environments by spec without the goal, policies by spec.
+_ENVS: dict = {}
+_POLICIES: dict = {}
+
+
+def _env_for(spec: EnvSpec):
+    key = (spec.env_id, spec.benchmark_seed, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+    if key not in _ENVS:
+        _ENVS[key] = make_env_from_spec(spec)
+    env = _ENVS[key]
+    if spec.env_id.startswith("metaworld/"):
+        from labcore.envs import _metaworld_benchmark
+
+        task = spec.env_id[len("metaworld/"):]
+        env.unwrapped.set_task(_metaworld_benchmark(task, spec.benchmark_seed).train_tasks[spec.goal])
+    return env
+
+
+def _run_job(args: tuple[EpisodeJob, tuple[PolicySpec, ...]]) -> Episode:
+    job, specs = args
+    key = (specs[job.policy_index], job.env.env_id)
+    if key not in _POLICIES:
+        _POLICIES[key] = specs[job.policy_index].build(job.env.env_id)
+    return run_episode(_env_for(job.env), _POLICIES[key], job)
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # one process per core; threads inside would only compete
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def default_workers() -> int:
+    """One worker per available core."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def run_jobs(
+    jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec], workers: int | None = None, desc: str = "episodes", progress: bool = True
+) -> list[Episode]:
+    """Run every job, in parallel when ``workers > 1``; results keep the order of ``jobs``."""
+    from tqdm.auto import tqdm
+
+    policies = tuple(policies)
+    workers = default_workers() if workers is None else max(1, int(workers))
+    payload = [(job, policies) for job in jobs]
+    if workers == 1 or len(jobs) <= 1:
+        _init_worker()
+        return [_run_job(p) for p in tqdm(payload, desc=desc, disable=not progress)]
+    chunksize = max(1, min(GOALS_PER_SEED, len(jobs) // (4 * workers)))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork"), initializer=_init_worker) as pool:
+        return list(tqdm(pool.map(_run_job, payload, chunksize=chunksize), total=len(jobs), desc=desc, disable=not progress))
+
+
+def episode_seed(root_seed: int, index: int) -> int:
+    """A 32-bit seed for episode ``index`` of a run seeded with ``root_seed`` (independent streams).
+
+    32 bits because dm_control seeds a legacy ``RandomState`` with it.
+    """
+    return int(np.random.SeedSequence([int(root_seed), int(index)]).generate_state(1, dtype=np.uint32)[0])
+
+
+def collection_jobs(
+    env_id: str, n_episodes: int, seed: int, policy_indices: Sequence[int] | None = None,
+    benchmark_seeds: Sequence[int] | None = None, max_episode_steps: int = 150, deterministic: bool = False,
+) -> list[EpisodeJob]:
+    """Jobs cycling through the 50 goals of the given benchmark seeds (default: seeds ``1000 + seed, ...``).
+
+    Collection uses benchmark seeds from 1000 up so that the goal configurations
+    of training data never coincide with the evaluation seeds 0, 1, 2, ...
+    """
+    check_env_id(env_id)
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be at least 1; got {n_episodes}.")
+    n_bench = -(-n_episodes // GOALS_PER_SEED)
+    benchmark_seeds = list(benchmark_seeds) if benchmark_seeds is not None else [1000 + seed + k for k in range(n_bench)]
+    policy_indices = list(policy_indices) if policy_indices is not None else [0] * n_episodes
+    if len(policy_indices) != n_episodes:
+        raise ValueError("policy_indices must give one policy per episode.")
+    jobs = []
+    for i in range(n_episodes):
+        bench = benchmark_seeds[(i // GOALS_PER_SEED) % len(benchmark_seeds)]
+        spec = EnvSpec(env_id, goal=i % GOALS_PER_SEED, benchmark_seed=bench, max_episode_steps=max_episode_steps)
+        jobs.append(EpisodeJob(spec, seed=episode_seed(seed, i), policy_index=policy_indices[i], deterministic=deterministic))
+    return jobs
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Outcome of :func:`evaluate`."""
+
+    success_rate: float
+    """Share of episodes with success at any step."""
+    ci95: tuple[float, float]
+    """Wilson 95% interval of the success rate."""
+    episodes: int
+    """Number of evaluation episodes."""
+    mean_return: float
+    """Mean undiscounted episode return."""
+    successes: np.ndarray
+    """Per-episode success, ``[episodes]`` (bool), in job order (seed-major, then goal)."""
+
+    def as_dict(self) -> dict:
+        return {"success_rate": self.success_rate, "ci95": list(self.ci95), "episodes": self.episodes, "mean_return": self.mean_return}
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (``scipy.stats.binomtest``)."""
+    from scipy.stats import binomtest
+
+    if trials < 1:
+        raise ValueError("need at least one trial for a confidence interval.")
+    ci = binomtest(int(successes), int(trials)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def evaluate(
+    env_id: str, policy: PolicySpec, n_seeds: int, n_goals: int = GOALS_PER_SEED, first_seed: int = 0,
+    workers: int | None = None, max_episode_steps: int = 150, progress: bool = True,
+) -> EvaluationResult:
+    """The evaluation protocol: deterministic actions on ``n_seeds x n_goals`` goal configurations."""
+    check_env_id(env_id)
+    if n_seeds < 1 or not (1 <= n_goals <= GOALS_PER_SEED):
+        raise ValueError(f"need n_seeds >= 1 and 1 <= n_goals <= {GOALS_PER_SEED}; got {n_seeds}, {n_goals}.")
+    jobs = [
+        EpisodeJob(EnvSpec(env_id, goal=g, benchmark_seed=s, max_episode_steps=max_episode_steps), seed=s * GOALS_PER_SEED + g, deterministic=True)
+        for s in range(first_seed, first_seed + n_seeds) for g in range(n_goals)
+    ]
+    episodes = run_jobs(jobs, [policy], workers=workers, desc=f"evaluating on {env_id}", progress=progress)
+    successes = np.array([ep.succeeded for ep in episodes])
+    return EvaluationResult(
+        success_rate=float(successes.mean()), ci95=wilson_interval(int(successes.sum()), len(successes)),
+        episodes=len(successes), mean_return=float(np.mean([ep.rewards.sum() for ep in episodes])), successes=successes,
+    )

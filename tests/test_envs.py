@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from labcore.envs import UnknownEnvironmentError, make_env, mujoco_handles, valid_env_ids
+from labcore.policies import scripted_policy
+
+
+def rollout(env, policy, seed, steps):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(steps):
+        mean, _ = policy.action_distribution(obs)
+        obs, reward, terminated, truncated, info = env.step(np.clip(mean, -1, 1).astype(np.float32))
+        assert isinstance(info["success"], bool)
+        out.append(obs)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("bad", ["metaworld/bin-pick-v3", "gym/CartPole-v1", "dmc/point_mass-impossible"])
+def test_unknown_ids_list_valid_ones(bad):
+    with pytest.raises(UnknownEnvironmentError, match="metaworld/bin-picking-v3"):
+        make_env(bad)
+
+
+def test_robosuite_not_yet():
+    with pytest.raises(UnknownEnvironmentError, match="Robosuite"):
+        make_env("robosuite/Lift")
+
+
+def test_valid_ids_include_the_lab_tasks():
+    ids = valid_env_ids()
+    for task in ("bin-picking-v3", "peg-insert-side-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3"):
+        assert f"metaworld/{task}" in ids
+    assert "dmc/point_mass-easy" in ids
+
+
+def test_metaworld_goal_selection_and_determinism():
+    env = make_env("metaworld/peg-insert-side-v3", goal=3, benchmark_seed=1, max_episode_steps=20)
+    policy = scripted_policy("metaworld/peg-insert-side-v3", 0.0)
+    a = rollout(env, policy, seed=5, steps=10)
+    b = rollout(make_env("metaworld/peg-insert-side-v3", goal=3, benchmark_seed=1), policy, seed=5, steps=10)
+    np.testing.assert_array_equal(a, b)
+    other_goal = make_env("metaworld/peg-insert-side-v3", goal=4, benchmark_seed=1).reset(seed=5)[0]
+    assert not np.allclose(a[0], other_goal)
+    assert a.shape[1] == 39 and env.action_space.shape == (4,)
+    model, data = mujoco_handles(env)
+    assert model.ngeom > 10 and data.qpos.shape == (model.nq,)
+    with pytest.raises(ValueError, match="goal"):
+        make_env("metaworld/peg-insert-side-v3", goal=50)
+
+
+def test_episode_is_truncated_at_max_steps():
+    env = make_env("metaworld/bin-picking-v3", max_episode_steps=5)
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(4, np.float32))[3] for _ in range(5)]
+    assert flags == [False] * 4 + [True]
+
+
+def test_dmc_point_mass():
+    env = make_env("dmc/point_mass-easy", goal=2, max_episode_steps=30)
+    policy = scripted_policy("dmc/point_mass-easy", 0.0)
+    a = rollout(env, policy, seed=3, steps=20)
+    b = rollout(env, policy, seed=3, steps=20)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape[1] == 4
+    model, data = mujoco_handles(env)
+    assert model.nq == 2

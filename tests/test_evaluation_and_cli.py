@@ -1,0 +1,50 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import norm
+
+from labcore.__main__ import main
+from labcore.bc import BCConfig, train_bc
+from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
+
+
+@pytest.mark.parametrize("k, n", [(0, 50), (37, 50), (50, 50), (3, 7)])
+def test_wilson_interval_closed_form(k, n):
+    z = norm.ppf(0.975)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(max(0.0, centre - half), abs=1e-9) and hi == pytest.approx(min(1.0, centre + half), abs=1e-9)
+
+
+def test_evaluate_dmc_point_mass():
+    result = evaluate("dmc/point_mass-easy", PolicySpec("scripted", 0.0), n_seeds=1, n_goals=4, workers=1, progress=False)
+    assert result.episodes == 4 and result.successes.dtype == bool
+    assert result.success_rate == 1.0 and result.ci95[1] == 1.0
+
+
+def test_bc_is_seeded_and_learns():
+    eps = run_jobs(collection_jobs("dmc/point_mass-easy", 6, seed=0, max_episode_steps=40), [PolicySpec("scripted", 0.0)], workers=1, progress=False)
+    cfg = BCConfig(epochs=15, batch_size=64, successful_only=False, seed=5)
+    a, hist = train_bc(eps, cfg, progress=False)
+    b, _ = train_bc(eps, cfg, progress=False)
+    for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+        torch.testing.assert_close(x, y)
+    assert hist[-1] < 0.5 * hist[0]
+    assert torch.all(a.log_std == -1.0)
+
+
+def test_cli_collect_train_evaluate(tmp_path, capsys):
+    data, ckpt, out = tmp_path / "demos", tmp_path / "bc.pt", tmp_path / "eval.json"
+    assert main(["collect", "--env", "dmc/point_mass-easy", "--policy", "scripted", "--noise", "0.05", "--episodes", "4",
+                 "--seed", "1", "--out", str(data), "--workers", "1", "--max-steps", "150"]) == 0
+    assert main(["train-bc", "--data", str(data), "--out", str(ckpt), "--epochs", "2"]) == 0
+    assert main(["evaluate", "--env", "dmc/point_mass-easy", "--policy", str(ckpt), "--seeds", "1", "--goals", "2",
+                 "--out", str(out), "--workers", "1", "--max-steps", "30"]) == 0
+    result = json.loads(out.read_text())
+    assert {"success_rate", "ci95", "episodes", "mean_return"} <= set(result) and result["episodes"] == 2
+    assert main(["evaluate", "--env", "metaworld/nope-v3", "--policy", "scripted", "--seeds", "1", "--out", str(out)]) == 2
+    assert "unknown environment id" in capsys.readouterr().err

@@ -1,0 +1,96 @@
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.special import expit
+
+from labcore.labels import TEACHERS, Teacher, return_labels, sample_segment_pairs, seed2_episode_pairs, seed2_label
+from labcore.rollouts import Episode, EpisodeJob
+from labcore.envs import EnvSpec
+
+
+def fake_episode(rewards, success_at=None, episode_id=0):
+    T = len(rewards)
+    success = np.zeros(T, bool)
+    if success_at is not None:
+        success[success_at] = True
+    z = np.zeros((T, 2))
+    return Episode(np.zeros((T + 1, 3)), z, z, z, z, np.zeros(T), np.asarray(rewards, float), np.zeros(T, bool),
+                   np.zeros(T, bool), success, "p", EpisodeJob(EnvSpec("dmc/point_mass-easy"), 0), episode_id=episode_id)
+
+
+def test_seed2_rule():
+    win, lose = fake_episode([0, 0, 1], success_at=2), fake_episode([5, 5, 5])
+    assert seed2_label(win, lose) == 1.0 and seed2_label(lose, win) == 0.0
+    assert seed2_label(lose, fake_episode([9, 9, 9])) == 0.5  # two failures tie
+    early, late = fake_episode([1, 0, 0], success_at=0), fake_episode([0, 0, 1], success_at=2)
+    assert seed2_label(early, late) == 1.0  # discounting favours the earlier reward
+    pairs = seed2_episode_pairs([dataclasses.replace(e, episode_id=i) for i, e in enumerate([win, lose, early, late])], 2, np.random.default_rng(0))
+    assert len(pairs) == 8 and all(p.episode_a != p.episode_b for p in pairs)
+
+
+def segment_rewards(n, rng):
+    return rng.uniform(0, 10, size=(n, 2, 16))
+
+
+def test_oracle_is_return_order():
+    rng = np.random.default_rng(0)
+    r = segment_rewards(1000, rng)
+    labels, answered = TEACHERS["oracle"].label(r, rng)
+    assert answered.all()
+    np.testing.assert_array_equal(labels, return_labels(r.sum(-1)))
+
+
+def test_mistake_rate_matches_parameter():
+    rng = np.random.default_rng(1)
+    r = segment_rewards(20_000, rng)
+    labels, _ = Teacher(mistake=0.1).label(r, rng)
+    rate = np.mean(labels != return_labels(r.sum(-1)))
+    assert abs(rate - 0.1) < 4 * np.sqrt(0.1 * 0.9 / 20_000)
+
+
+def test_equal_and_skip_follow_their_thresholds():
+    rng = np.random.default_rng(2)
+    r = segment_rewards(5000, rng)
+    R = r.sum(-1)
+    scale = np.mean(np.abs(R))
+    labels, _ = Teacher(equal_fraction=0.1).label(r, rng)
+    np.testing.assert_array_equal(labels == 0.5, np.abs(R[:, 0] - R[:, 1]) < 0.1 * scale)
+    _, answered = Teacher(skip_fraction=0.9).label(r, rng)
+    np.testing.assert_array_equal(answered, R.max(1) >= 0.9 * scale)
+
+
+def test_stochastic_teacher_follows_bradley_terry():
+    rng = np.random.default_rng(3)
+    # one fixed query asked many times: the empirical preference matches sigmoid(beta dR / R_bar)
+    r = np.tile(np.array([[[6.0] * 4, [5.0] * 4]]), (40_000, 1, 1))
+    labels, _ = Teacher(beta=1.0).label(r, rng)
+    R = r.sum(-1)
+    p = expit((R[0, 0] - R[0, 1]) / np.mean(np.abs(R)))
+    assert abs(labels.mean() - p) < 4 * np.sqrt(p * (1 - p) / 40_000)
+
+
+def test_myopic_weights_hand_computed():
+    rng = np.random.default_rng(4)
+    r = np.array([[[10.0, 0.0, 0.0], [0.0, 0.0, 9.0]]])
+    # weights 0.81, 0.9, 1: 8.1 < 9
+    assert Teacher(myopic_gamma=0.9).label(r, rng)[0][0] == 0.0
+    assert Teacher().label(r, rng)[0][0] == 1.0
+
+
+def test_teacher_checks():
+    with pytest.raises(ValueError):
+        Teacher(mistake=1.5)
+    with pytest.raises(ValueError, match="pairs, 2, steps"):
+        Teacher().label(np.zeros((3, 16)), np.random.default_rng(0))
+
+
+def test_segment_sampling():
+    eps = [fake_episode(np.arange(20.0) + 100 * i, episode_id=i) for i in range(3)]
+    seg = sample_segment_pairs(eps, 50, 8, np.random.default_rng(0))
+    for k in range(50):
+        for side in range(2):
+            e, s = seg.episode[k, side], seg.start[k, side]
+            np.testing.assert_array_equal(seg.rewards[k, side], eps[e].rewards[s:s + 8])
+    pairs = seg.to_pairs(eps, np.ones(50))
+    assert all(p.end_a - p.start_a == 8 for p in pairs)

@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+import torch
+from scipy.stats import norm
+
+from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, load_policy, reduce_steps, save_policy
+from labcore.policies import gaussian_log_density, sample_action, scripted_policy
+
+
+def test_gaussian_log_density_against_scipy():
+    rng = np.random.default_rng(0)
+    a, m, s = rng.normal(size=(5, 4)), rng.normal(size=(5, 4)), rng.uniform(0.1, 2, size=(5, 4))
+    np.testing.assert_allclose(gaussian_log_density(a, m, s), norm.logpdf(a, m, s).sum(-1), rtol=1e-12)
+
+
+def test_deterministic_density_is_a_dirac():
+    assert gaussian_log_density([1.0, 2.0], [1.0, 2.0], [0.0, 0.0]) == np.inf
+    assert gaussian_log_density([1.0, 2.5], [1.0, 2.0], [0.0, 0.0]) == -np.inf
+    with pytest.raises(ValueError):
+        gaussian_log_density([1.0], [1.0], [-1.0])
+
+
+def test_sample_action_records_the_unclipped_sample():
+    policy = scripted_policy("dmc/point_mass-easy", 0.7)
+    obs = np.array([0.2, -0.1, 0.0, 0.0])
+    step = sample_action(policy, obs, np.random.default_rng(1), -np.ones(2), np.ones(2))
+    np.testing.assert_array_equal(step.executed, np.clip(step.sampled, -1, 1))
+    assert step.log_prob == pytest.approx(norm.logpdf(step.sampled, step.mean, 0.7).sum())
+    same = sample_action(policy, obs, np.random.default_rng(1), -np.ones(2), np.ones(2))
+    np.testing.assert_array_equal(step.sampled, same.sampled)
+
+
+def test_policy_log_prob_against_torch_distributions():
+    torch.manual_seed(0)
+    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=5, act_dim=3, hidden=(8, 8), init_log_std=-0.5))
+    obs, act = torch.randn(2, 7, 5), torch.randn(2, 7, 3)
+    expected = torch.distributions.Normal(policy.mean(obs), torch.exp(policy.log_std)).log_prob(act).sum(-1)
+    logp = policy.log_prob(obs, act)
+    assert logp.shape == (2, 7)
+    torch.testing.assert_close(logp, expected)
+    torch.testing.assert_close(reduce_steps(logp, "sum"), expected.sum(-1))
+    mask = torch.ones(2, 7)
+    mask[1, 4:] = 0
+    torch.testing.assert_close(reduce_steps(logp, "mean", mask)[1], expected[1, :4].mean())
+    with pytest.raises(ValueError, match="obs_dim"):
+        policy.log_prob(torch.randn(2, 7, 4), act)
+    with pytest.raises(ValueError, match="reduction"):
+        reduce_steps(logp, "max")
+
+
+def test_default_architecture_and_fixed_or_learned_std():
+    fixed = GaussianMLPPolicy()
+    sizes = [m.out_features for m in fixed.mean_net if isinstance(m, torch.nn.Linear)]
+    assert sizes == [256, 256, 4] and fixed.mean_net[0].in_features == 39
+    assert "log_std" not in dict(fixed.named_parameters())
+    learned = GaussianMLPPolicy(GaussianMLPConfig(learn_log_std=True))
+    assert "log_std" in dict(learned.named_parameters())
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=4, act_dim=2, hidden=(16,)))
+    path = save_policy(policy, tmp_path / "p.pt", {"method": "test"})
+    loaded = load_policy(path)
+    obs = np.random.default_rng(0).normal(size=4)
+    for x, y in zip(policy.action_distribution(obs), loaded.action_distribution(obs)):
+        np.testing.assert_array_equal(x, y)
+    blob = torch.load(path, weights_only=False)
+    assert blob["labcore_version"] and blob["config"]["hidden"] == (16,) and blob["training"] == {"method": "test"}
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception):
+        load_policy(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError):
+        load_policy(tmp_path / "missing.pt")
