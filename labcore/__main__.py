@@ -87,6 +87,18 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from labcore.reproduce import reproduce_metaworld_dpo
+
+    if args.experiment != "metaworld-dpo":
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo.")
+    result = reproduce_metaworld_dpo(args.task, args.profile, seed=args.seed, workers=args.workers)
+    result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
+    write_json_atomic(args.out, result)
+    print(f"wrote {args.out} ({result['total_s']:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m labcore", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -124,6 +136,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
+    p = sub.add_parser("reproduce", help="reproduce a seed experiment and write its result file")
+    p.add_argument("experiment", choices=["metaworld-dpo"])
+    p.add_argument("--task", required=True, help="Meta-World task, e.g. bin-picking-v3")
+    p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_reproduce)
+
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True, help="checkpoint file to write")
@@ -135,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "profile", "unset") is None:
+        from labcore.profiles import current_profile
+
+        args.profile = current_profile()
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as err:

@@ -1,0 +1,250 @@
+"""One training loop for every preference objective, batched over pairs.
+
+Episodes are stacked once into padded tensors (``obs [N, T+1, obs_dim]``,
+``actions [N, T, act_dim]``, ``mask [N, T]``, the behaviour policy's mean and
+std); a pair is two episode indices and two step ranges. A minibatch gathers
+both sides at once and evaluates the policy on all their steps in one call, so
+there is no Python loop over pairs. The frozen reference policy's per-step
+log-probabilities are computed once, before training.
+
+Log-probabilities are taken at the *sampled* (unclipped) actions, the ones
+whose density the behaviour policy recorded.
+
+Per epoch the loop reports the loss, preference accuracy (the share of pairs
+whose score ranks the preferred side higher), the mean per-step log-probability
+of chosen and rejected segments, the mean absolute action mean on the chosen
+segments (how far the policy's mean has left the action box), and, every
+``eval_every`` epochs, the success rate of the deterministic policy. Metrics go
+to any number of callbacks (``on_epoch``), e.g. the Rerun logger of
+:mod:`labcore.viz`, which knows nothing of training.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+
+from labcore import objectives as obj
+from labcore.datasets import PreferencePair
+from labcore.models import GaussianMLPPolicy, reduce_steps
+from labcore.rollouts import Episode
+
+Method = Literal["dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_deterministic"]
+METHODS: tuple[str, ...] = ("dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_deterministic")
+
+
+@dataclass
+class EpisodeTensors:
+    """Padded episodes, ``N`` of at most ``T`` steps."""
+
+    obs: torch.Tensor
+    """``[N, T, obs_dim]``: the observation before each step."""
+    actions: torch.Tensor
+    """Sampled (unclipped) actions, ``[N, T, act_dim]``."""
+    mask: torch.Tensor
+    """1 for real steps, 0 for padding, ``[N, T]``."""
+    behaviour_mean: torch.Tensor
+    """The behaviour policy's mean, ``[N, T, act_dim]``."""
+    behaviour_std: torch.Tensor
+    """The behaviour policy's std, ``[N, T, act_dim]``."""
+    rewards: torch.Tensor
+    """``[N, T]``."""
+
+    @staticmethod
+    def from_episodes(episodes: list[Episode]) -> "EpisodeTensors":
+        T = max(len(e) for e in episodes)
+        N, obs_dim, act_dim = len(episodes), episodes[0].observations.shape[1], episodes[0].actions.shape[1]
+        obs, act, mean = np.zeros((N, T, obs_dim)), np.zeros((N, T, act_dim)), np.zeros((N, T, act_dim))
+        std, mask, rew = np.ones((N, T, act_dim)), np.zeros((N, T)), np.zeros((N, T))
+        for i, e in enumerate(episodes):
+            n = len(e)
+            obs[i, :n], act[i, :n], mean[i, :n], std[i, :n] = e.observations[:-1], e.sampled_actions, e.action_mean, e.action_std
+            mask[i, :n], rew[i, :n] = 1.0, e.rewards
+        f = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+        return EpisodeTensors(f(obs), f(act), f(mask), f(mean), f(std), f(rew))
+
+
+@dataclass
+class PairIndex:
+    """``P`` pairs as tensors: preferred (``w``) and dispreferred (``l``) episode indices and step windows."""
+
+    episode_w: torch.Tensor
+    episode_l: torch.Tensor
+    window_w: torch.Tensor
+    """``[P, T]`` step mask of the preferred segment."""
+    window_l: torch.Tensor
+
+    @staticmethod
+    def from_pairs(pairs: list[PreferencePair], episodes: list[Episode], T: int) -> "PairIndex":
+        """Orient each strict pair so the preferred side comes first; ties (label 0.5) are left out."""
+        index = {e.episode_id: i for i, e in enumerate(episodes)}
+        rows = []
+        for p in pairs:
+            if p.label == 0.5:
+                continue
+            a, b = (index[p.episode_a], p.start_a, p.end_a), (index[p.episode_b], p.start_b, p.end_b)
+            rows.append((a, b) if p.label == 1.0 else (b, a))
+        if not rows:
+            raise ValueError("no strict preference pairs to train on (all were ties).")
+        steps = torch.arange(T)
+
+        def window(s, e):
+            return ((steps >= s) & (steps < e)).float()
+
+        return PairIndex(
+            episode_w=torch.tensor([w[0] for w, _ in rows]), episode_l=torch.tensor([l[0] for _, l in rows]),
+            window_w=torch.stack([window(w[1], w[2]) for w, _ in rows]), window_l=torch.stack([window(l[1], l[2]) for _, l in rows]),
+        )
+
+    def __len__(self) -> int:
+        return len(self.episode_w)
+
+
+@dataclass(frozen=True)
+class PreferenceConfig:
+    """Settings of :func:`train_preferences` (defaults: the seed report's DPO)."""
+
+    method: str = "dpo"
+    """One of ``METHODS``."""
+    beta: float = 0.01
+    """DPO / DPOP temperature."""
+    lam: float = 0.5
+    """DPOP penalty weight (``dpop_*``) or CPL conservative bias (``cpl``)."""
+    alpha: float = 0.1
+    """CPL / PPL temperature."""
+    gamma: float = 0.99
+    """PPL discount."""
+    horizon: int = 1
+    """PPL look-ahead ``L`` inside the segment."""
+    bc_weight: float = 1.0
+    """CPL+BC: weight of the BC term."""
+    assumed_std: float = 0.1
+    """PPL-deterministic: the std assumed for every segment's behaviour policy."""
+    reduction: str = "mean"
+    """How DPO/DPOP reduce per-step log-probs to a trajectory score: ``mean`` (seed report) or ``sum``."""
+    lr: float = 1e-5
+    """Adam learning rate (cosine-annealed to 0 over training)."""
+    epochs: int = 20
+    """Passes over the pairs."""
+    batch_size: int = 32
+    """Pairs per update."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip."""
+    eval_every: int = 0
+    """Evaluate success every this many epochs (0: never)."""
+    seed: int = 0
+    """Seeds the minibatch order."""
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}.")
+        if self.reduction not in ("mean", "sum"):
+            raise ValueError(f"reduction must be 'mean' or 'sum'; got {self.reduction!r}.")
+
+
+def pair_losses(policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch.Tensor, pairs: PairIndex, idx: torch.Tensor, cfg: PreferenceConfig) -> dict[str, torch.Tensor]:
+    """Loss ``[b]`` and diagnostics for the minibatch ``idx`` of pairs."""
+    ew, el = pairs.episode_w[idx], pairs.episode_l[idx]
+    mw, ml = pairs.window_w[idx] * data.mask[ew], pairs.window_l[idx] * data.mask[el]
+    both = torch.cat([ew, el])
+    logp = policy.log_prob(data.obs[both], data.actions[both])  # [2b, T] in one call
+    lw, ll = logp[: len(idx)], logp[len(idx):]
+    m = cfg.method
+    if m in ("dpo", "dpop_inside", "dpop_outside"):
+        pw, pl = reduce_steps(lw, cfg.reduction, mw), reduce_steps(ll, cfg.reduction, ml)
+        rw, rl = reduce_steps(ref_logp[ew], cfg.reduction, mw), reduce_steps(ref_logp[el], cfg.reduction, ml)
+        loss = obj.dpo_loss(pw, pl, rw, rl, cfg.beta) if m == "dpo" else obj.dpop_loss(pw, pl, rw, rl, cfg.beta, cfg.lam, m.split("_")[1])
+        score_gap = (pw - rw) - (pl - rl)
+    elif m in ("cpl", "cpl_bc"):
+        loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.lam, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml)
+        score_gap = (lw * mw).sum(-1) - (ll * ml).sum(-1)
+    else:
+        mu = policy.mean(data.obs[both])
+        std = torch.exp(policy.log_std).expand_as(mu)
+        if m == "ppl":
+            kl = obj.gaussian_kl(data.behaviour_mean[both], data.behaviour_std[both], mu, std)
+        else:
+            kl = obj.ppl_deterministic_kl(data.actions[both], mu, std, cfg.assumed_std)
+        kw, kl_ = kl[: len(idx)], kl[len(idx):]
+        sw = obj.ppl_score(lw, kw, cfg.alpha, cfg.gamma, cfg.horizon, mw)
+        sl = obj.ppl_score(ll, kl_, cfg.alpha, cfg.gamma, cfg.horizon, ml)
+        loss = -torch.nn.functional.logsigmoid(sw - sl)
+        score_gap = sw - sl
+    with torch.no_grad():
+        chosen_mean_abs = (policy.mean(data.obs[ew]).abs().mean(-1) * mw).sum() / mw.sum()
+    return {
+        "loss": loss,
+        "correct": (score_gap > 0).float(),
+        "logp_chosen": (lw * mw).sum(-1) / mw.sum(-1),
+        "logp_rejected": (ll * ml).sum(-1) / ml.sum(-1),
+        "mean_abs_action_mean": chosen_mean_abs.expand(len(idx)),
+    }
+
+
+@dataclass
+class TrainingResult:
+    policy: GaussianMLPPolicy
+    history: list[dict] = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+
+
+def train_preferences(
+    reference: GaussianMLPPolicy, data: EpisodeTensors, pairs: PairIndex, cfg: PreferenceConfig,
+    evaluate_fn: Callable[[GaussianMLPPolicy], float] | None = None,
+    on_epoch: list[Callable[[int, dict], None]] | None = None, progress: bool = True,
+) -> TrainingResult:
+    """Fine-tune a copy of ``reference`` on ``pairs``; the reference itself stays frozen."""
+    from tqdm.auto import tqdm
+
+    policy = copy.deepcopy(reference).train()
+    with torch.no_grad():
+        ref_logp = reference.log_prob(data.obs, data.actions)
+    optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr)
+    steps_per_epoch = math.ceil(len(pairs) / cfg.batch_size)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(1, cfg.epochs * steps_per_epoch))
+    generator = torch.Generator().manual_seed(cfg.seed)
+    result = TrainingResult(policy=policy, config=asdict(cfg))
+    callbacks = on_epoch or []
+
+    def record(epoch: int, sums: dict | None) -> None:
+        metrics = {"epoch": epoch}
+        if sums is not None:
+            metrics.update({k: v / len(pairs) for k, v in sums.items()})
+        else:  # before training: measure on all pairs without updating
+            with torch.no_grad():
+                out = pair_losses(policy, data, ref_logp, pairs, torch.arange(len(pairs)), cfg)
+            metrics.update({k: float(v.mean()) for k, v in out.items()})
+        metrics["accuracy"] = metrics.pop("correct")
+        if evaluate_fn is not None and cfg.eval_every and epoch % cfg.eval_every == 0:
+            policy.eval()
+            metrics["success_rate"] = float(evaluate_fn(policy))
+            policy.train()
+        result.history.append(metrics)
+        for cb in callbacks:
+            cb(epoch, metrics)
+
+    record(0, None)
+    bar = tqdm(range(1, cfg.epochs + 1), desc=f"{cfg.method}", disable=not progress)
+    for epoch in bar:
+        order = torch.randperm(len(pairs), generator=generator)
+        sums = {k: 0.0 for k in ("loss", "correct", "logp_chosen", "logp_rejected", "mean_abs_action_mean")}
+        for k in range(0, len(order), cfg.batch_size):
+            idx = order[k:k + cfg.batch_size]
+            out = pair_losses(policy, data, ref_logp, pairs, idx, cfg)
+            loss = out["loss"].mean()
+            optimiser.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+            optimiser.step()
+            schedule.step()
+            for name, v in out.items():
+                sums[name] += float(v.detach().sum())
+        record(epoch, sums)
+        bar.set_postfix(loss=f"{result.history[-1]['loss']:.3f}", chosen=f"{result.history[-1]['logp_chosen']:.1f}")
+    policy.eval()
+    return result
