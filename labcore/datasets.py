@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import labcore
+from labcore.atomic import atomic_path
 from labcore.envs import EnvSpec
 from labcore.rollouts import Episode, EpisodeJob
 
@@ -191,18 +192,11 @@ def _check_before_saving(episodes: list[Episode]) -> None:
 
 def write_pairs(path: str | os.PathLike, pairs: list[PreferencePair]) -> None:
     """Write the pairs table through a temporary file and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(PAIR_COLUMNS)
-            for p in pairs:
-                writer.writerow([getattr(p, c) for c in PAIR_COLUMNS])
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(PAIR_COLUMNS)
+        for p in pairs:
+            writer.writerow([getattr(p, c) for c in PAIR_COLUMNS])
 
 
 def _fail(where: str, what: str) -> DatasetError:

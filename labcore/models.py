@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -28,6 +27,7 @@ import torch
 from torch import nn
 
 import labcore
+from labcore.atomic import atomic_path
 
 CHECKPOINT_FORMAT = "labcore.gaussian_mlp/1"
 
@@ -81,7 +81,10 @@ class GaussianMLPPolicy(nn.Module):
         self._check_obs(obs)
         if actions.shape[-1] != self.config.act_dim or actions.shape[:-1] != obs.shape[:-1]:
             raise ValueError(f"actions {tuple(actions.shape)} must match observations {tuple(obs.shape)} with act_dim = {self.config.act_dim}.")
-        mu = self.mean(obs)
+        return self.log_prob_given_mean(self.mean(obs), actions)
+
+    def log_prob_given_mean(self, mu: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``log N(a; mu, exp(log_std)^2)`` summed over actions, for a mean already computed (saves a forward pass)."""
         z = (actions - mu) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
@@ -115,18 +118,10 @@ def reduce_steps(logp: torch.Tensor, reduction: Literal["sum", "mean"], mask: to
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, then rename: never a half-written checkpoint."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    """``torch.save`` through a temporary file and a rename: never a half-written checkpoint."""
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return Path(path)
 
 
 def save_policy(policy: GaussianMLPPolicy, path: str | os.PathLike, training: dict | None = None) -> Path:

@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
-    from labcore.__main__ import write_json_atomic
+    from labcore.atomic import write_json_atomic
 
     results = {"command": " ".join(["python -m labcore.survey"] + sys.argv[1:]), "tasks": {}}
     for env_id in args.tasks:

@@ -147,12 +147,21 @@ class PreferenceConfig:
             raise ValueError(f"reduction must be 'mean' or 'sum'; got {self.reduction!r}.")
 
 
-def pair_losses(policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch.Tensor, pairs: PairIndex, idx: torch.Tensor, cfg: PreferenceConfig) -> dict[str, torch.Tensor]:
-    """Loss ``[b]`` and diagnostics for the minibatch ``idx`` of pairs."""
+def pair_losses(
+    policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch.Tensor, pairs: PairIndex, idx: torch.Tensor,
+    cfg: PreferenceConfig, mean_cache: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Loss ``[b]`` and diagnostics for the minibatch ``idx`` of pairs.
+
+    ``mean_cache [N, T, act_dim]``, when given, holds the policy's means on every
+    episode (used before training, when the policy is the reference).
+    """
     ew, el = pairs.episode_w[idx], pairs.episode_l[idx]
     mw, ml = pairs.window_w[idx] * data.mask[ew], pairs.window_l[idx] * data.mask[el]
     both = torch.cat([ew, el])
-    logp = policy.log_prob(data.obs[both], data.actions[both])  # [2b, T] in one call
+    # both sides of every pair in one forward pass: [2b, T, act_dim]
+    mu = mean_cache[both] if mean_cache is not None else policy.mean(data.obs[both])
+    logp = policy.log_prob_given_mean(mu, data.actions[both])
     lw, ll = logp[: len(idx)], logp[len(idx):]
     m = cfg.method
     if m in ("dpo", "dpop_inside", "dpop_outside"):
@@ -164,7 +173,6 @@ def pair_losses(policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch
         loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.lam, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml)
         score_gap = (lw * mw).sum(-1) - (ll * ml).sum(-1)
     else:
-        mu = policy.mean(data.obs[both])
         std = torch.exp(policy.log_std).expand_as(mu)
         if m == "ppl":
             kl = obj.gaussian_kl(data.behaviour_mean[both], data.behaviour_std[both], mu, std)
@@ -176,7 +184,7 @@ def pair_losses(policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch
         loss = -torch.nn.functional.logsigmoid(sw - sl)
         score_gap = sw - sl
     with torch.no_grad():
-        chosen_mean_abs = (policy.mean(data.obs[ew]).abs().mean(-1) * mw).sum() / mw.sum()
+        chosen_mean_abs = (mu[: len(idx)].abs().mean(-1) * mw).sum() / mw.sum()
     return {
         "loss": loss,
         "correct": (score_gap > 0).float(),
@@ -202,8 +210,9 @@ def train_preferences(
     from tqdm.auto import tqdm
 
     policy = copy.deepcopy(reference).train()
-    with torch.no_grad():
-        ref_logp = reference.log_prob(data.obs, data.actions)
+    with torch.no_grad():  # in chunks of episodes: one pass over everything would need gigabytes of activations
+        ref_mean = torch.cat([reference.mean(chunk) for chunk in data.obs.split(64)])
+        ref_logp = reference.log_prob_given_mean(ref_mean, data.actions)
     optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr)
     steps_per_epoch = math.ceil(len(pairs) / cfg.batch_size)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(1, cfg.epochs * steps_per_epoch))
@@ -215,9 +224,9 @@ def train_preferences(
         metrics = {"epoch": epoch}
         if sums is not None:
             metrics.update({k: v / len(pairs) for k, v in sums.items()})
-        else:  # before training: measure on all pairs without updating
+        else:  # before training the policy is the reference, whose means are cached
             with torch.no_grad():
-                out = pair_losses(policy, data, ref_logp, pairs, torch.arange(len(pairs)), cfg)
+                out = pair_losses(policy, data, ref_logp, pairs, torch.arange(len(pairs)), cfg, mean_cache=ref_mean)
             metrics.update({k: float(v.mean()) for k, v in out.items()})
         metrics["accuracy"] = metrics.pop("correct")
         if evaluate_fn is not None and cfg.eval_every and epoch % cfg.eval_every == 0:

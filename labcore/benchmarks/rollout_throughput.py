@@ -6,7 +6,9 @@ Three measurements over the same episodes (same goals, same seeds, same policy):
 
 1. **plain loop**: one process, a fresh environment per episode, the policy
    called step by step: what one would write first;
-2. **labcore**: :func:`labcore.rollouts.run_jobs` with one worker per core and
+2. **labcore, 1 worker**: the same code path as 3 in one process (environments
+   reused across goals), which separates the gain of reuse from that of parallelism;
+3. **labcore**: :func:`labcore.rollouts.run_jobs` with one worker per core and
    environments reused across goals (collection: noisy scripted expert;
    evaluation: deterministic);
 3. **ceiling**: ``mujoco.mj_step`` on the same model in a bare loop, converted
@@ -69,11 +71,20 @@ def measure(env_id: str, episodes: int, noise_std: float, workers: int) -> dict:
         start = time.perf_counter()
         steps = plain_loop(jobs, noise_std)
         plain = steps / (time.perf_counter() - start)
+        from labcore import rollouts
+
+        rollouts._ENVS.clear()  # every variant builds its environments afresh
+        start = time.perf_counter()
+        eps = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=1, desc=mode, progress=False)
+        single = sum(len(e) for e in eps) / (time.perf_counter() - start)
+        rollouts._ENVS.clear()
         start = time.perf_counter()
         eps = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=workers, desc=mode, progress=False)
         ours = sum(len(e) for e in eps) / (time.perf_counter() - start)
-        results[mode] = {"plain_steps_per_s": plain, "labcore_steps_per_s": ours, "speedup": ours / plain}
-        print(f"{mode:>10}: plain loop {plain:8.0f} steps/s | labcore ({workers} workers) {ours:8.0f} steps/s | ratio {ours / plain:.2f}x")
+        results[mode] = {"plain_steps_per_s": plain, "labcore_1_worker_steps_per_s": single, "labcore_steps_per_s": ours,
+                         "speedup": ours / plain, "parallel_speedup": ours / single}
+        print(f"{mode:>10}: plain loop {plain:7.0f} steps/s | labcore 1 worker {single:7.0f} | labcore {workers} workers {ours:7.0f} | "
+              f"ratio vs plain {ours / plain:.2f}x, vs 1 worker {ours / single:.2f}x")
     raw, frame_skip = mj_step_ceiling(env_id)
     ceiling = raw / frame_skip
     results["mj_step"] = {"mj_steps_per_s": raw, "frame_skip": frame_skip, "env_step_equivalent_per_s": ceiling}
@@ -94,7 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     results = measure(args.env, args.episodes, args.noise, args.workers)
     if args.out:
-        from labcore.__main__ import write_json_atomic
+        from labcore.atomic import write_json_atomic
 
         write_json_atomic(args.out, dict(results, command=f"python -m labcore.benchmarks.rollout_throughput --env {args.env} --episodes {args.episodes} --noise {args.noise} --workers {args.workers}"))
 

@@ -1,0 +1,96 @@
+"""One epoch of DPO, batched over pairs (labcore) against a per-pair Python loop (the seed code's way).
+
+    python -m labcore.benchmarks.dpo_epoch [--pairs 5000] [--episodes 1000] [--steps 150] [--out FILE.json]
+
+The pair set has the paper profile's shape (1,000 reference rollouts of 150
+steps, about 5,000 success-versus-failure pairs); the values are random, since
+the cost of an epoch does not depend on them. Both versions do the same
+updates: minibatches of 32 pairs, DPO on per-step-mean log-probabilities, Adam,
+gradient clipping. The loop version keeps episodes as numpy arrays, converts
+each pair's two trajectories to tensors, runs the policy and the frozen
+reference on each side separately and accumulates the loss pair by pair, as the
+seed code did; labcore caches the reference once and evaluates all 64 segments
+of a minibatch in one pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from labcore import objectives as obj
+from labcore.models import GaussianMLPPolicy
+from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+
+
+def make_data(episodes: int, steps: int, pairs: int, seed: int = 0) -> tuple[EpisodeTensors, PairIndex]:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(episodes, steps, 39, generator=g)
+    actions = torch.randn(episodes, steps, 4, generator=g).clamp(-1, 1)
+    ones = torch.ones(episodes, steps)
+    data = EpisodeTensors(obs, actions, ones, actions.clone(), torch.full_like(actions, 0.37), ones.clone())
+    w = torch.randint(0, episodes, (pairs,), generator=g)
+    l = torch.randint(0, episodes, (pairs,), generator=g)
+    window = torch.ones(pairs, steps)
+    return data, PairIndex(w, l, window, window.clone())
+
+
+def per_pair_loop_epoch(reference: GaussianMLPPolicy, data: EpisodeTensors, pairs: PairIndex, cfg: PreferenceConfig) -> None:
+    """The seed code's pattern: episodes kept as numpy arrays, each pair converted, both policies run per pair."""
+    import copy
+
+    obs_np, act_np = data.obs.numpy(), data.actions.numpy()
+    policy = copy.deepcopy(reference).train()
+    optimiser = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    order = torch.randperm(len(pairs), generator=torch.Generator().manual_seed(cfg.seed))
+    for k in range(0, len(order), cfg.batch_size):
+        optimiser.zero_grad()
+        batch = order[k:k + cfg.batch_size]
+        total, accuracy = 0.0, 0.0
+        for i in batch.tolist():
+            ew, el = int(pairs.episode_w[i]), int(pairs.episode_l[i])
+            obs_w, act_w = torch.FloatTensor(obs_np[ew]), torch.FloatTensor(act_np[ew])
+            obs_l, act_l = torch.FloatTensor(obs_np[el]), torch.FloatTensor(act_np[el])
+            lw, ll = policy.log_prob(obs_w, act_w).mean(), policy.log_prob(obs_l, act_l).mean()
+            with torch.no_grad():
+                rw, rl = reference.log_prob(obs_w, act_w).mean(), reference.log_prob(obs_l, act_l).mean()
+            loss = obj.dpo_loss(lw, ll, rw, rl, cfg.beta)
+            accuracy += float((lw - rw).item() > (ll - rl).item())
+            total = total + loss
+        (total / len(batch)).backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optimiser.step()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=int, default=5000)
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    reference = GaussianMLPPolicy()
+    data, pairs = make_data(args.episodes, args.steps, args.pairs)
+    cfg = PreferenceConfig(method="dpo", epochs=1)
+    start = time.perf_counter()
+    per_pair_loop_epoch(reference, data, pairs, cfg)
+    loop = time.perf_counter() - start
+    start = time.perf_counter()
+    train_preferences(reference, data, pairs, cfg, progress=False)
+    batched = time.perf_counter() - start
+    print(f"one DPO epoch over {len(pairs)} pairs ({args.steps} steps each), torch threads {torch.get_num_threads()}:")
+    print(f"  per-pair Python loop: {loop:7.1f} s")
+    print(f"  labcore, batched:     {batched:7.1f} s  (includes caching the reference and the before-training metrics)")
+    print(f"  speed-up: {loop / batched:.1f}x")
+    if args.out:
+        from labcore.atomic import write_json_atomic
+
+        write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "loop_s": loop, "batched_s": batched, "speedup": loop / batched,
+                                     "torch_threads": torch.get_num_threads(), "command": "python -m labcore.benchmarks.dpo_epoch"})
+
+
+if __name__ == "__main__":
+    main()
