@@ -1,10 +1,13 @@
 """labcore: the small library behind the preference-learning lab notebooks.
 
-Modules (dependencies point downwards only):
-
-- ``labcore.profiles``: the ``LAB_PROFILE`` switch (smoke / lab / paper).
-- ``labcore.toy``: exact tabular MaxEnt RL and the toy experiments of notebook 01
-  (numpy and scipy only; knows nothing of simulators, torch or plotting).
+Each module has one job; the README's architecture table lists them and the
+direction of their dependencies. In short: ``profiles`` (the ``LAB_PROFILE``
+switch) and ``toy`` (exact tabular MaxEnt RL, notebook 01) stand alone;
+``envs`` -> ``policies`` -> ``rollouts`` -> ``datasets`` / ``labels`` hold the
+simulator side (notebook 02); ``objectives`` knows only tensors; ``models``,
+``bc``, ``training`` and ``rlhf`` train policies; ``calibration``, ``survey``
+and ``reproduce`` run whole experiments (notebook 03), and ``__main__`` is the
+command line.
 """
 
 __version__ = "0.1.0"
