@@ -75,7 +75,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     if args.experiment != "metaworld-dpo":
         raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo.")
-    result = reproduce_metaworld_dpo(args.task, args.profile, seed=args.seed, workers=args.workers)
+    result = reproduce_metaworld_dpo(args.task, args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir)
     result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
@@ -126,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--out", required=True)
+    p.add_argument("--rrd-dir", default=None, help="stream each method's training curves to Rerun recordings in this folder")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")

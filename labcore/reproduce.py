@@ -77,8 +77,14 @@ PREFERENCE_METHODS = {
 }
 
 
-def reproduce_metaworld_dpo(task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True) -> dict:
-    """Run the whole pipeline for one Meta-World task; returns the result record."""
+def reproduce_metaworld_dpo(
+    task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, rrd_dir: str | Path | None = None,
+) -> dict:
+    """Run the whole pipeline for one Meta-World task; returns the result record.
+
+    With ``rrd_dir``, each preference method's training curves stream to
+    ``<rrd_dir>/<task>_<profile>_<method>.rrd`` (open with ``rerun FILE.rrd``).
+    """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     env_id = task if task.startswith("metaworld/") else f"metaworld/{task}"
@@ -118,7 +124,15 @@ def reproduce_metaworld_dpo(task: str, profile: str, seed: int = 0, workers: int
         say(f"[4/5] training on {len(index)} success-vs-failure pairs (of {len(pairs)})")
         policies, histories = {"bc": reference}, {}
         for name, kwargs in PREFERENCE_METHODS.items():
-            result = train_preferences(reference, data, index, PreferenceConfig(epochs=scale.epochs, seed=seed, **kwargs), progress=progress)
+            callbacks = []
+            if rrd_dir is not None:
+                from labcore.viz.rerun_metrics import RerunMetricsLogger
+
+                callbacks.append(RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_{name}.rrd", recording_name=name))
+            result = train_preferences(reference, data, index, PreferenceConfig(epochs=scale.epochs, seed=seed, **kwargs),
+                                       on_epoch=callbacks, progress=progress)
+            for cb in callbacks:
+                cb.close()
             policies[name], histories[name] = result.policy, result.history
             lap(f"train_{name}")
         rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed)

@@ -77,11 +77,27 @@ def test_reward_model_learns_the_preferences_and_rwr_runs(small_data):
     assert weights[preferred].mean() > weights[~preferred].mean()
 
 
+def test_training_curves_stream_to_rerun(small_data, tmp_path):
+    from labcore.viz.rerun_metrics import RerunMetricsLogger, read_scalar_series
+
+    eps, pairs, data, reference = small_data
+    index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])
+    logger = RerunMetricsLogger(tmp_path / "dpo.rrd", recording_name="dpo")
+    result = train_preferences(reference, data, index, PreferenceConfig(method="dpo", epochs=3, batch_size=8, lr=1e-3), on_epoch=[logger], progress=False)
+    logger.close()
+    series = read_scalar_series(tmp_path / "dpo.rrd")
+    for name in ("loss", "accuracy", "logp_chosen", "logp_rejected", "mean_abs_action_mean"):
+        assert [e for e, _ in series[f"train/{name}"]] == [0, 1, 2, 3], name  # one value per epoch
+        assert [v for _, v in series[f"train/{name}"]] == pytest.approx([h[name] for h in result.history])
+
+
 def test_reproduce_smoke(tmp_path):
     from labcore.__main__ import main
 
     out = tmp_path / "result.json"
-    assert main(["reproduce", "metaworld-dpo", "--task", "bin-picking-v3", "--profile", "smoke", "--out", str(out)]) == 0
+    assert main(["reproduce", "metaworld-dpo", "--task", "bin-picking-v3", "--profile", "smoke", "--out", str(out),
+                 "--rrd-dir", str(tmp_path / "rrd")]) == 0
+    assert sorted(p.name for p in (tmp_path / "rrd").iterdir()) == [f"bin-picking-v3_smoke_{m}.rrd" for m in ("dpo", "dpop_inside", "dpop_outside")]
     result = json.loads(out.read_text())
     assert set(result["methods"]) == {"bc", "dpo", "dpop_outside", "dpop_inside", "rlhf_rwr"}
     for name, entry in result["methods"].items():
