@@ -191,6 +191,13 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
     return gym.wrappers.TimeLimit(DMControlEnv(domain, task, goal), max_episode_steps=max_episode_steps)
 
 
+def set_goal(env: gym.Env, spec: EnvSpec) -> None:
+    """Re-target an existing Meta-World environment to ``spec``'s goal (cheaper than building a new one)."""
+    if spec.env_id.startswith(METAWORLD_PREFIX):
+        task = spec.env_id[len(METAWORLD_PREFIX):]
+        env.unwrapped.set_task(_metaworld_benchmark(task, int(spec.benchmark_seed)).train_tasks[spec.goal])
+
+
 def make_env_from_spec(spec: EnvSpec) -> gym.Env:
     return make_env(spec.env_id, goal=spec.goal, benchmark_seed=spec.benchmark_seed, max_episode_steps=spec.max_episode_steps)
 

@@ -24,7 +24,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec
+from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec, set_goal
 from labcore.policies import BehaviourPolicy, sample_action, scripted_policy
 
 
@@ -171,11 +171,7 @@ def _env_for(spec: EnvSpec):
     if key not in _ENVS:
         _ENVS[key] = make_env_from_spec(spec)
     env = _ENVS[key]
-    if spec.env_id.startswith("metaworld/"):
-        from labcore.envs import _metaworld_benchmark
-
-        task = spec.env_id[len("metaworld/"):]
-        env.unwrapped.set_task(_metaworld_benchmark(task, spec.benchmark_seed).train_tasks[spec.goal])
+    set_goal(env, spec)  # environments are reused across goals: building a Meta-World one costs ~0.7 s
     return env
 
 
