@@ -71,11 +71,18 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from labcore.reproduce import reproduce_metaworld_dpo
+    if args.experiment == "metaworld-dpo":
+        from labcore.reproduce import reproduce_metaworld_dpo
 
-    if args.experiment != "metaworld-dpo":
-        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo.")
-    result = reproduce_metaworld_dpo(args.task, args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir)
+        if not args.task or len(args.task) != 1:
+            raise ValueError("metaworld-dpo needs exactly one --task, e.g. --task bin-picking-v3.")
+        result = reproduce_metaworld_dpo(args.task[0], args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir)
+    elif args.experiment == "ppl-metaworld":
+        from labcore.ppl_study import run_ppl_study
+
+        result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
+    else:  # argparse's choices make this unreachable from the command line
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, ppl-metaworld.")
     result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
@@ -120,8 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("reproduce", help="reproduce a seed experiment and write its result file")
-    p.add_argument("experiment", choices=["metaworld-dpo"])
-    p.add_argument("--task", required=True, help="Meta-World task, e.g. bin-picking-v3")
+    p.add_argument("experiment", choices=["metaworld-dpo", "ppl-metaworld"],
+                   help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-metaworld: PPL vs CPL on policy-labelled data (notebook 04)")
+    p.add_argument("--task", nargs="+", default=None,
+                   help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-metaworld: default, the profile's tasks)")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)

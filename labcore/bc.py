@@ -10,6 +10,10 @@ the seed report. For demonstrations collected with action noise it is not: the
 stored behaviour mean is the expert's correction in a state the noise pushed it
 into, and learning it (as DART does) makes the clone robust to its own small
 errors. Both cases use the same target, read from the policy-label fields.
+
+A dataset without policy labels has only the executed actions; BC on such data
+(``target="executed_action"``, all episodes) is the label-free baseline of
+notebook 04.
 """
 
 from __future__ import annotations
@@ -37,16 +41,25 @@ class BCConfig:
     """Train only on episodes that succeeded."""
     log_std: float = -1.0
     """The fixed log standard deviation of the policy."""
+    target: str = "behaviour_mean"
+    """Regression target: ``behaviour_mean`` (the clipped policy-label mean) or ``executed_action`` (what a label-free dataset holds)."""
     seed: int = 0
     """Seeds the initial weights and the minibatch order."""
 
 
-def demonstration_arrays(episodes: list[Episode], successful_only: bool, low: float = -1.0, high: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Stack ``(s_t, clip(mu_t))`` of the chosen episodes: ``obs [N, obs_dim]``, ``targets [N, act_dim]``."""
+def demonstration_arrays(
+    episodes: list[Episode], successful_only: bool, low: float = -1.0, high: float = 1.0, target: str = "behaviour_mean",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stack ``(s_t, clip(mu_t))`` (or ``(s_t, a_t)``) of the chosen episodes: ``obs [N, obs_dim]``, ``targets [N, act_dim]``."""
     chosen = [ep for ep in episodes if ep.succeeded or not successful_only]
     if not chosen:
         raise ValueError("no demonstrations to train on (no episode succeeded); collect more or set successful_only=False.")
-    targets = np.concatenate([np.clip(ep.action_mean, low, high) for ep in chosen])
+    if target == "behaviour_mean":
+        targets = np.concatenate([np.clip(ep.action_mean, low, high) for ep in chosen])
+    elif target == "executed_action":
+        targets = np.concatenate([ep.actions for ep in chosen])
+    else:
+        raise ValueError(f"target must be 'behaviour_mean' or 'executed_action'; got {target!r}.")
     return np.concatenate([ep.observations[:-1] for ep in chosen]), targets
 
 
@@ -54,7 +67,7 @@ def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: b
     """Fit a :class:`GaussianMLPPolicy` by MSE; returns the policy and the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
-    obs, actions = demonstration_arrays(episodes, config.successful_only)
+    obs, actions = demonstration_arrays(episodes, config.successful_only, target=config.target)
     generator = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)
     policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=obs.shape[1], act_dim=actions.shape[1], init_log_std=config.log_std))

@@ -48,19 +48,24 @@ class GaussianMLPConfig:
     """Train the log std (a parameter) or keep it fixed (a buffer)."""
 
 
+def layernorm_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """``Linear -> LayerNorm -> ReLU`` per hidden width, then a linear head: the lab's one MLP shape."""
+    layers: list[nn.Module] = []
+    width = in_dim
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*layers)
+
+
 class GaussianMLPPolicy(nn.Module):
     """``pi_theta(a|s) = N(a; mu_theta(s), diag(exp(2 log_std)))``."""
 
     def __init__(self, config: GaussianMLPConfig = GaussianMLPConfig()):
         super().__init__()
         self.config = config
-        layers: list[nn.Module] = []
-        width = config.obs_dim
-        for h in config.hidden:
-            layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.ReLU()]
-            width = h
-        layers.append(nn.Linear(width, config.act_dim))
-        self.mean_net = nn.Sequential(*layers)
+        self.mean_net = layernorm_mlp(config.obs_dim, config.hidden, config.act_dim)
         log_std = torch.full((config.act_dim,), float(config.init_log_std))
         if config.learn_log_std:
             self.log_std = nn.Parameter(log_std)

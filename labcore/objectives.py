@@ -94,16 +94,33 @@ def ppl_score(logp_steps: torch.Tensor, kl_steps: torch.Tensor, alpha: float, ga
 
 def ppl_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, kl_w_steps: torch.Tensor, kl_l_steps: torch.Tensor,
-    alpha: float, gamma: float, horizon: int,
+    alpha: float, gamma: float, horizon: int, lam: float = 1.0,
+    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """PPL: ``-log sigmoid(S_w - S_l)`` with :func:`ppl_score`.
+    """PPL: ``-log sigmoid(S_w - S_l)`` with :func:`ppl_score`; with a conservative bias, ``softplus(-(S_w - lam S_l))``.
 
     ``kl_*_steps[b, t]`` is ``KL(mu_sigma(.|s_t) || pi(.|s_t))``, the KL of the
     segment's behaviour policy (its policy label) from the learned policy at
     step ``t``: closed form for Gaussians (:func:`gaussian_kl`), or the
-    one-sample estimate (:func:`kl_one_sample`).
+    one-sample estimate (:func:`kl_one_sample`). ``lam = 1`` (the default) is the
+    plain Bradley-Terry form (``softplus(-x) = -log sigmoid(x)``); ``lam < 1`` is
+    CPL's conservative bias, which stops the optimiser from widening the margin
+    by making both segments unlikely (notebook 04 shows both).
     """
-    return -F.logsigmoid(ppl_score(logp_w_steps, kl_w_steps, alpha, gamma, horizon) - ppl_score(logp_l_steps, kl_l_steps, alpha, gamma, horizon))
+    S_w = ppl_score(logp_w_steps, kl_w_steps, alpha, gamma, horizon, mask_w)
+    S_l = ppl_score(logp_l_steps, kl_l_steps, alpha, gamma, horizon, mask_l)
+    return F.softplus(-(S_w - lam * S_l))
+
+
+def ppl_bc_loss(
+    logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, kl_w_steps: torch.Tensor, kl_l_steps: torch.Tensor,
+    alpha: float, gamma: float, horizon: int, bc_weight: float,
+    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``lam = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
+    steps = logp_w_steps.shape[-1] if mask_w is None else mask_w.sum(-1).clamp_min(1)
+    bc = -_masked_sum(logp_w_steps, mask_w) / steps
+    return ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l) + bc_weight * bc
 
 
 def gaussian_kl(mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor) -> torch.Tensor:

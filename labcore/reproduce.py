@@ -14,7 +14,8 @@ The pipeline (seed-2 recipe, LAB_NOTES section 2, with the lab's choices noted):
 4. DPO (beta 0.01, per-step mean log-probs, Adam 1e-5 cosine, 20 epochs,
    batch 32, clip 1), DPOP with the penalty outside (lambda 0.5, the seed
    report) and inside (beta 0.3, lambda 50, the DPOP paper), and RLHF
-   (mean-pooled Bradley-Terry reward model, then RWR);
+   (mean-pooled Bradley-Terry reward model, then RWR, and, online, PPO on the
+   learned reward, :mod:`labcore.ppo`);
 5. the evaluation protocol for every method on benchmark seeds 0, 1, ...
    (never used for training or selection). Each method's **final** policy is
    reported; there is no checkpoint selection.
@@ -36,6 +37,7 @@ import numpy as np
 from labcore.bc import BCConfig, train_bc
 from labcore.labels import seed2_episode_pairs
 from labcore.models import save_policy
+from labcore.ppo import PPOConfig, ppo_finetune
 from labcore.profiles import PROFILES
 from labcore.rlhf import RLHFConfig, rwr_finetune, train_reward_model
 from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs
@@ -62,11 +64,17 @@ class ReproduceScale:
     """Goals per evaluation seed."""
     demo_noise: float = 0.1
     """Action noise of the demonstrations."""
+    ppo_iterations: int = 60
+    """PPO on the learned reward: rollout-and-update rounds (the seed's 60)."""
+    ppo_episodes: int = 64
+    """PPO: episodes per round (the seed's 64)."""
 
 
 SCALES = {
-    "smoke": ReproduceScale(demos=40, bc_epochs=30, rollouts=30, pairs_per_rollout=10, epochs=2, eval_seeds=1, eval_goals=5),
-    "lab": ReproduceScale(demos=200, bc_epochs=60, rollouts=200, pairs_per_rollout=10, epochs=20, eval_seeds=2),
+    "smoke": ReproduceScale(demos=40, bc_epochs=30, rollouts=30, pairs_per_rollout=10, epochs=2, eval_seeds=1, eval_goals=5,
+                            ppo_iterations=2, ppo_episodes=4),
+    "lab": ReproduceScale(demos=200, bc_epochs=60, rollouts=200, pairs_per_rollout=10, epochs=20, eval_seeds=2,
+                          ppo_iterations=15, ppo_episodes=32),
     "paper": ReproduceScale(demos=2500, bc_epochs=60, rollouts=1000, pairs_per_rollout=10, epochs=20, eval_seeds=24),
 }
 
@@ -140,13 +148,27 @@ def reproduce_metaworld_dpo(
         reward_model, reward_history = train_reward_model(data, all_strict, rlhf_cfg, progress)
         policies["rlhf_rwr"], _ = rwr_finetune(reference, data, reward_model, rlhf_cfg, progress)
         lap("train_rlhf_rwr")
+        say(f"      PPO on the learned reward: {scale.ppo_iterations} rounds of {scale.ppo_episodes} episodes")
+        callbacks = []
+        if rrd_dir is not None:
+            from labcore.viz.rerun_metrics import RerunMetricsLogger
+
+            callbacks.append(RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_rlhf_ppo.rrd", recording_name="rlhf_ppo"))
+        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed)
+        policies["rlhf_ppo"], histories["rlhf_ppo"] = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
+        for cb in callbacks:
+            cb.close()
+        lap("train_rlhf_ppo")
         say(f"[5/5] evaluating {len(policies)} policies on {scale.eval_seeds} x {scale.eval_goals} goals")
         methods = {}
         for name, policy in policies.items():
             path = save_policy(policy, Path(tmp) / f"{name}.pt")
             ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers, progress=progress)
             entry = ev.as_dict()
-            if name in histories:
+            if name == "rlhf_ppo":
+                h = histories[name]
+                entry.update({key + "_per_iteration": [m[key] for m in h] for key in ("learned_return", "env_return", "rollout_success_rate", "approx_kl")})
+            elif name in histories:
                 h = histories[name]
                 entry.update({key + "_per_epoch": [m[key] for m in h] for key in ("logp_chosen", "logp_rejected", "accuracy", "mean_abs_action_mean", "loss")})
             methods[name] = entry

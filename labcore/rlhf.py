@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from labcore import objectives as obj
-from labcore.models import GaussianMLPPolicy
+from labcore.models import GaussianMLPPolicy, layernorm_mlp
 from labcore.training import EpisodeTensors, PairIndex
 
 
@@ -29,12 +29,7 @@ class RewardModel(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)):
         super().__init__()
-        layers, width = [], obs_dim + act_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.ReLU()]
-            width = h
-        layers.append(nn.Linear(width, 1))
-        self.net = nn.Sequential(*layers)
+        self.net = layernorm_mlp(obs_dim + act_dim, hidden, 1)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Per-step rewards: ``[..., obs_dim]``, ``[..., act_dim]`` -> ``[...]``."""

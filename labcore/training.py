@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Callable, Literal
 
 import numpy as np
@@ -31,11 +33,11 @@ import torch
 
 from labcore import objectives as obj
 from labcore.datasets import PreferencePair
-from labcore.models import GaussianMLPPolicy, reduce_steps
+from labcore.models import GaussianMLPPolicy, reduce_steps, save_policy
 from labcore.rollouts import Episode
 
-Method = Literal["dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_deterministic"]
-METHODS: tuple[str, ...] = ("dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_deterministic")
+Method = Literal["dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_bc", "ppl_deterministic"]
+METHODS: tuple[str, ...] = ("dpo", "dpop_inside", "dpop_outside", "cpl", "cpl_bc", "ppl", "ppl_bc", "ppl_deterministic")
 
 
 @dataclass
@@ -71,13 +73,36 @@ class EpisodeTensors:
 
 @dataclass
 class PairIndex:
-    """``P`` pairs as tensors: preferred (``w``) and dispreferred (``l``) episode indices and step windows."""
+    """``P`` pairs as tensors: preferred (``w``) and dispreferred (``l``) episode indices and step windows.
+
+    A window is a contiguous run of steps; ``start_*`` and ``length_*`` are
+    derived from the ``[P, T]`` masks when not given.
+    """
 
     episode_w: torch.Tensor
     episode_l: torch.Tensor
     window_w: torch.Tensor
     """``[P, T]`` step mask of the preferred segment."""
     window_l: torch.Tensor
+    start_w: torch.Tensor | None = None
+    """``[P]`` first step of the preferred segment."""
+    start_l: torch.Tensor | None = None
+    length_w: torch.Tensor | None = None
+    """``[P]`` number of steps of the preferred segment."""
+    length_l: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        steps = torch.arange(self.window_w.shape[-1])
+        for side in ("w", "l"):
+            window = getattr(self, f"window_{side}")
+            length = window.sum(-1).long()
+            start = window.argmax(-1)  # first step of the window
+            if torch.any(length < 1) or not torch.equal(((steps >= start[:, None]) & (steps < (start + length)[:, None])).float(), window.float()):
+                raise ValueError(f"every {side!r} window must be a non-empty contiguous run of steps.")
+            if getattr(self, f"start_{side}") is None:
+                setattr(self, f"start_{side}", start)
+            if getattr(self, f"length_{side}") is None:
+                setattr(self, f"length_{side}", length)
 
     @staticmethod
     def from_pairs(pairs: list[PreferencePair], episodes: list[Episode], T: int) -> "PairIndex":
@@ -105,6 +130,18 @@ class PairIndex:
         return len(self.episode_w)
 
 
+def gather_windows(x: torch.Tensor, episodes: torch.Tensor, start: torch.Tensor, length: int) -> torch.Tensor:
+    """Rows ``x[episodes[b], start[b] : start[b] + length]``: ``x [N, T, ...]`` -> ``[b, length, ...]``.
+
+    Steps past the end of an episode repeat its last step (they are masked out
+    by the caller). Working on the segment's own steps, not the whole episode,
+    saves the forward passes over steps no pair uses, and makes step ``t`` of a
+    segment count from the segment's start, as the discounts of PPL require.
+    """
+    steps = (start[:, None] + torch.arange(length)[None, :]).clamp_max(x.shape[1] - 1)
+    return x[episodes[:, None], steps]
+
+
 @dataclass(frozen=True)
 class PreferenceConfig:
     """Settings of :func:`train_preferences` (defaults: the seed report's DPO)."""
@@ -122,7 +159,9 @@ class PreferenceConfig:
     horizon: int = 1
     """PPL look-ahead ``L`` inside the segment."""
     bc_weight: float = 1.0
-    """CPL+BC: weight of the BC term."""
+    """CPL+BC and PPL+BC: weight of the BC term."""
+    ppl_lam: float = 1.0
+    """PPL / PPL-deterministic conservative bias: 1 is the plain ``-log sigmoid(S_w - S_l)``, below 1 CPL's bias."""
     assumed_std: float = 0.1
     """PPL-deterministic: the std assumed for every segment's behaviour policy."""
     reduction: str = "mean"
@@ -135,6 +174,8 @@ class PreferenceConfig:
     """Pairs per update."""
     grad_clip: float = 1.0
     """Gradient-norm clip."""
+    precision: str = "float32"
+    """Arithmetic of the policy's forward pass: ``float32`` (every committed result), or ``bfloat16`` (:func:`bfloat16_mean`; fast on CPUs with AMX, about 3 significant digits)."""
     eval_every: int = 0
     """Evaluate success every this many epochs (0: never)."""
     seed: int = 0
@@ -145,6 +186,24 @@ class PreferenceConfig:
             raise ValueError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}.")
         if self.reduction not in ("mean", "sum"):
             raise ValueError(f"reduction must be 'mean' or 'sum'; got {self.reduction!r}.")
+        if self.precision not in ("float32", "bfloat16"):
+            raise ValueError(f"precision must be 'float32' or 'bfloat16'; got {self.precision!r}.")
+
+
+def bfloat16_mean(policy: GaussianMLPPolicy, obs: torch.Tensor) -> torch.Tensor:
+    """``mu_theta(s)`` computed in bfloat16, returned in float32: ``obs [..., obs_dim]`` -> ``[..., act_dim]``.
+
+    The float32 weights are cast for the forward pass (gradients flow back to
+    them through the cast), so the optimiser keeps full-precision weights while
+    every matrix product and LayerNorm runs on bfloat16 (AMX tiles on recent
+    x86 CPUs). Casting the whole network avoids autocast's conversions around
+    each LayerNorm, which autocast keeps in float32.
+    """
+    from torch.func import functional_call
+
+    policy._check_obs(obs)
+    weights = {name: p.to(torch.bfloat16) for name, p in policy.mean_net.named_parameters()}
+    return functional_call(policy.mean_net, weights, (obs.to(torch.bfloat16),)).float()
 
 
 def pair_losses(
@@ -153,20 +212,32 @@ def pair_losses(
 ) -> dict[str, torch.Tensor]:
     """Loss ``[b]`` and diagnostics for the minibatch ``idx`` of pairs.
 
+    Both sides are cut to their windows (``[b, L]`` steps, ``L`` the longest
+    window of the batch) and go through the policy in one forward pass.
     ``mean_cache [N, T, act_dim]``, when given, holds the policy's means on every
     episode (used before training, when the policy is the reference).
     """
-    ew, el = pairs.episode_w[idx], pairs.episode_l[idx]
-    mw, ml = pairs.window_w[idx] * data.mask[ew], pairs.window_l[idx] * data.mask[el]
-    both = torch.cat([ew, el])
-    # both sides of every pair in one forward pass: [2b, T, act_dim]
-    mu = mean_cache[both] if mean_cache is not None else policy.mean(data.obs[both])
-    logp = policy.log_prob_given_mean(mu, data.actions[both])
-    lw, ll = logp[: len(idx)], logp[len(idx):]
+    b = len(idx)
+    episodes = torch.cat([pairs.episode_w[idx], pairs.episode_l[idx]])
+    start = torch.cat([pairs.start_w[idx], pairs.start_l[idx]])
+    length = torch.cat([pairs.length_w[idx], pairs.length_l[idx]])
+    L = int(length.max())
+    mask = (torch.arange(L)[None, :] < length[:, None]).float() * gather_windows(data.mask, episodes, start, L)
+    actions = gather_windows(data.actions, episodes, start, L)
+    # both sides of every pair in one forward pass: [2b, L, act_dim]
+    if mean_cache is not None:
+        mu = gather_windows(mean_cache, episodes, start, L)
+    elif cfg.precision == "bfloat16":
+        mu = bfloat16_mean(policy, gather_windows(data.obs, episodes, start, L))
+    else:
+        mu = policy.mean(gather_windows(data.obs, episodes, start, L))
+    logp = policy.log_prob_given_mean(mu, actions)
+    ref = gather_windows(ref_logp, episodes, start, L)
+    lw, ll, mw, ml = logp[:b], logp[b:], mask[:b], mask[b:]
     m = cfg.method
     if m in ("dpo", "dpop_inside", "dpop_outside"):
         pw, pl = reduce_steps(lw, cfg.reduction, mw), reduce_steps(ll, cfg.reduction, ml)
-        rw, rl = reduce_steps(ref_logp[ew], cfg.reduction, mw), reduce_steps(ref_logp[el], cfg.reduction, ml)
+        rw, rl = reduce_steps(ref[:b], cfg.reduction, mw), reduce_steps(ref[b:], cfg.reduction, ml)
         loss = obj.dpo_loss(pw, pl, rw, rl, cfg.beta) if m == "dpo" else obj.dpop_loss(pw, pl, rw, rl, cfg.beta, cfg.lam, m.split("_")[1])
         score_gap = (pw - rw) - (pl - rl)
     elif m in ("cpl", "cpl_bc"):
@@ -174,23 +245,23 @@ def pair_losses(
         score_gap = (lw * mw).sum(-1) - (ll * ml).sum(-1)
     else:
         std = torch.exp(policy.log_std).expand_as(mu)
-        if m == "ppl":
-            kl = obj.gaussian_kl(data.behaviour_mean[both], data.behaviour_std[both], mu, std)
+        if m in ("ppl", "ppl_bc"):
+            kl = obj.gaussian_kl(gather_windows(data.behaviour_mean, episodes, start, L), gather_windows(data.behaviour_std, episodes, start, L), mu, std)
         else:
-            kl = obj.ppl_deterministic_kl(data.actions[both], mu, std, cfg.assumed_std)
-        kw, kl_ = kl[: len(idx)], kl[len(idx):]
-        sw = obj.ppl_score(lw, kw, cfg.alpha, cfg.gamma, cfg.horizon, mw)
-        sl = obj.ppl_score(ll, kl_, cfg.alpha, cfg.gamma, cfg.horizon, ml)
-        loss = -torch.nn.functional.logsigmoid(sw - sl)
-        score_gap = sw - sl
+            kl = obj.ppl_deterministic_kl(actions, mu, std, cfg.assumed_std)
+        if m == "ppl_bc":
+            loss = obj.ppl_bc_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.bc_weight, mw, ml)
+        else:
+            loss = obj.ppl_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.ppl_lam, mw, ml)
+        score_gap = obj.ppl_score(lw, kl[:b], cfg.alpha, cfg.gamma, cfg.horizon, mw) - obj.ppl_score(ll, kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, ml)
     with torch.no_grad():
-        chosen_mean_abs = (mu[: len(idx)].abs().mean(-1) * mw).sum() / mw.sum()
+        chosen_mean_abs = (mu[:b].abs().mean(-1) * mw).sum() / mw.sum()
     return {
         "loss": loss,
         "correct": (score_gap > 0).float(),
         "logp_chosen": (lw * mw).sum(-1) / mw.sum(-1),
         "logp_rejected": (ll * ml).sum(-1) / ml.sum(-1),
-        "mean_abs_action_mean": chosen_mean_abs.expand(len(idx)),
+        "mean_abs_action_mean": chosen_mean_abs.expand(b),
     }
 
 
@@ -205,8 +276,15 @@ def train_preferences(
     reference: GaussianMLPPolicy, data: EpisodeTensors, pairs: PairIndex, cfg: PreferenceConfig,
     evaluate_fn: Callable[[GaussianMLPPolicy], float] | None = None,
     on_epoch: list[Callable[[int, dict], None]] | None = None, progress: bool = True,
+    checkpoint_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
 ) -> TrainingResult:
-    """Fine-tune a copy of ``reference`` on ``pairs``; the reference itself stays frozen."""
+    """Fine-tune a copy of ``reference`` on ``pairs``; the reference itself stays frozen.
+
+    With ``checkpoint_dir``, the policy is saved (atomically, with the config and
+    the history so far) as ``<method>_epoch<k>.pt`` every ``checkpoint_every``
+    epochs and after the last one, so intermediate policies can be evaluated or
+    replayed later.
+    """
     from tqdm.auto import tqdm
 
     policy = copy.deepcopy(reference).train()
@@ -254,6 +332,8 @@ def train_preferences(
             for name, v in out.items():
                 sums[name] += float(v.detach().sum())
         record(epoch, sums)
+        if checkpoint_dir is not None and ((checkpoint_every and epoch % checkpoint_every == 0) or epoch == cfg.epochs):
+            save_policy(policy, Path(checkpoint_dir) / f"{cfg.method}_epoch{epoch}.pt", {"config": result.config, "history": result.history})
         bar.set_postfix(loss=f"{result.history[-1]['loss']:.3f}", chosen=f"{result.history[-1]['logp_chosen']:.1f}")
     policy.eval()
     return result

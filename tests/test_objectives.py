@@ -133,3 +133,17 @@ def test_extreme_log_probabilities_stay_finite(name):
     assert loss.shape == (2,) and torch.all(torch.isfinite(loss)) and torch.all(torch.isfinite(x.grad))
     y = torch.full_like(x, 1e4)
     assert torch.all(torch.isfinite(f(y)))
+
+
+def test_ppl_conservative_bias_by_hand():
+    """lam = 1 is -log sigmoid(S_w - S_l); lam < 1 is softplus(-(S_w - lam S_l)), as CPL's bias."""
+    logp_w, logp_l = torch.tensor([[-1.0, -2.0]]), torch.tensor([[-3.0, -1.0]])
+    kl_w, kl_l = torch.tensor([[0.0, 0.5]]), torch.tensor([[0.0, 2.0]])
+    alpha, gamma = 0.5, 0.9
+    # horizon 1: S = alpha [(logp_0 - gamma kl_1) + gamma logp_1]
+    S_w = alpha * ((-1.0 - 0.9 * 0.5) + 0.9 * -2.0)
+    S_l = alpha * ((-3.0 - 0.9 * 2.0) + 0.9 * -1.0)
+    plain = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1)
+    biased = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1, lam=0.5)
+    assert plain.item() == pytest.approx(math.log1p(math.exp(-(S_w - S_l))), rel=1e-6)
+    assert biased.item() == pytest.approx(math.log1p(math.exp(-(S_w - 0.5 * S_l))), rel=1e-6)

@@ -10,13 +10,16 @@ gradient clipping. The loop version keeps episodes as numpy arrays, converts
 each pair's two trajectories to tensors, runs the policy and the frozen
 reference on each side separately and accumulates the loss pair by pair, as the
 seed code did; labcore caches the reference once and evaluates all 64 segments
-of a minibatch in one pass.
+of a minibatch in one pass, in float32 (the default, used for every committed
+result) and with the forward pass in bfloat16 (``precision="bfloat16"``,
+:func:`labcore.training.bfloat16_mean`; it pays off on CPUs with AMX tiles).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import torch
 
@@ -81,14 +84,18 @@ def main() -> None:
     start = time.perf_counter()
     train_preferences(reference, data, pairs, cfg, progress=False)
     batched = time.perf_counter() - start
+    start = time.perf_counter()
+    train_preferences(reference, data, pairs, replace(cfg, precision="bfloat16"), progress=False)
+    batched_bf16 = time.perf_counter() - start
     print(f"one DPO epoch over {len(pairs)} pairs ({args.steps} steps each), torch threads {torch.get_num_threads()}:")
-    print(f"  per-pair Python loop: {loop:7.1f} s")
-    print(f"  labcore, batched:     {batched:7.1f} s  (includes caching the reference and the before-training metrics)")
-    print(f"  speed-up: {loop / batched:.1f}x")
+    print(f"  per-pair Python loop:         {loop:7.1f} s")
+    print(f"  labcore, batched, float32:    {batched:7.1f} s  speed-up {loop / batched:.1f}x  (includes caching the reference and the before-training metrics)")
+    print(f"  labcore, batched, bfloat16:   {batched_bf16:7.1f} s  speed-up {loop / batched_bf16:.1f}x")
     if args.out:
         from labcore.atomic import write_json_atomic
 
         write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "loop_s": loop, "batched_s": batched, "speedup": loop / batched,
+                                     "batched_bf16_s": batched_bf16, "speedup_bf16": loop / batched_bf16,
                                      "torch_threads": torch.get_num_threads(), "command": "python -m labcore.benchmarks.dpo_epoch"})
 
 
