@@ -47,6 +47,12 @@ def _masked_sum(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     return (x if mask is None else x * mask).sum(-1)
 
 
+def _mean_nll(logp_steps: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """The BC term of CPL+BC and PPL+BC: mean negative log-likelihood over (unmasked) steps, ``[B, T]`` -> ``[B]``."""
+    steps = logp_steps.shape[-1] if mask is None else mask.sum(-1).clamp_min(1)
+    return -_masked_sum(logp_steps, mask) / steps
+
+
 def cpl_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, alpha: float, lam: float = 0.5,
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
@@ -65,9 +71,7 @@ def cpl_bc_loss(
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """CPL+BC: the contrastive term with ``lam = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
-    steps = logp_w_steps.shape[-1] if mask_w is None else mask_w.sum(-1).clamp_min(1)
-    bc = -_masked_sum(logp_w_steps, mask_w) / steps
-    return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * bc
+    return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
 
 
 def lookahead_kl(kl_steps: torch.Tensor, gamma: float, horizon: int) -> torch.Tensor:
@@ -118,9 +122,7 @@ def ppl_bc_loss(
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``lam = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
-    steps = logp_w_steps.shape[-1] if mask_w is None else mask_w.sum(-1).clamp_min(1)
-    bc = -_masked_sum(logp_w_steps, mask_w) / steps
-    return ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l) + bc_weight * bc
+    return ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
 
 
 def gaussian_kl(mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor) -> torch.Tensor:

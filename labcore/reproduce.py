@@ -85,6 +85,15 @@ PREFERENCE_METHODS = {
 }
 
 
+def curve_loggers(rrd_dir: str | Path | None, env_id: str, profile: str, method: str) -> list:
+    """A Rerun logger for ``<rrd_dir>/<task>_<profile>_<method>.rrd``, or none without ``rrd_dir``."""
+    if rrd_dir is None:
+        return []
+    from labcore.viz.rerun_metrics import RerunMetricsLogger
+
+    return [RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_{method}.rrd", recording_name=method)]
+
+
 def reproduce_metaworld_dpo(
     task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, rrd_dir: str | Path | None = None,
 ) -> dict:
@@ -132,11 +141,7 @@ def reproduce_metaworld_dpo(
         say(f"[4/5] training on {len(index)} success-vs-failure pairs (of {len(pairs)})")
         policies, histories = {"bc": reference}, {}
         for name, kwargs in PREFERENCE_METHODS.items():
-            callbacks = []
-            if rrd_dir is not None:
-                from labcore.viz.rerun_metrics import RerunMetricsLogger
-
-                callbacks.append(RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_{name}.rrd", recording_name=name))
+            callbacks = curve_loggers(rrd_dir, env_id, profile, name)
             result = train_preferences(reference, data, index, PreferenceConfig(epochs=scale.epochs, seed=seed, **kwargs),
                                        on_epoch=callbacks, progress=progress)
             for cb in callbacks:
@@ -149,11 +154,7 @@ def reproduce_metaworld_dpo(
         policies["rlhf_rwr"], _ = rwr_finetune(reference, data, reward_model, rlhf_cfg, progress)
         lap("train_rlhf_rwr")
         say(f"      PPO on the learned reward: {scale.ppo_iterations} rounds of {scale.ppo_episodes} episodes")
-        callbacks = []
-        if rrd_dir is not None:
-            from labcore.viz.rerun_metrics import RerunMetricsLogger
-
-            callbacks.append(RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_rlhf_ppo.rrd", recording_name="rlhf_ppo"))
+        callbacks = curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo")
         ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed)
         policies["rlhf_ppo"], histories["rlhf_ppo"] = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
         for cb in callbacks:
