@@ -22,6 +22,7 @@ to any number of callbacks (``on_epoch``), e.g. the Rerun logger of
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 from labcore import objectives as obj
+from labcore.allocator import keep_freed_memory
 from labcore.datasets import PreferencePair
 from labcore.models import GaussianMLPPolicy, reduce_steps, save_policy
 from labcore.rollouts import Episode
@@ -287,9 +289,12 @@ def train_preferences(
     """
     from tqdm.auto import tqdm
 
+    keep_freed_memory()
     policy = copy.deepcopy(reference).train()
+    # the reference in the policy's own arithmetic, so the two agree exactly before the first update
+    reference_mean = reference.mean if cfg.precision == "float32" else functools.partial(bfloat16_mean, reference)
     with torch.no_grad():  # in chunks of episodes: one pass over everything would need gigabytes of activations
-        ref_mean = torch.cat([reference.mean(chunk) for chunk in data.obs.split(64)])
+        ref_mean = torch.cat([reference_mean(chunk) for chunk in data.obs.split(64)])
         ref_logp = reference.log_prob_given_mean(ref_mean, data.actions)
     optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr)
     steps_per_epoch = math.ceil(len(pairs) / cfg.batch_size)

@@ -1,6 +1,6 @@
 """One epoch of DPO, batched over pairs (labcore) against a per-pair Python loop (the seed code's way).
 
-    python -m labcore.benchmarks.dpo_epoch [--pairs 5000] [--episodes 1000] [--steps 150] [--out FILE.json]
+    python -m labcore.benchmarks.dpo_epoch [--pairs 5000] [--episodes 1000] [--steps 150] [--repeats 3] [--out FILE.json]
 
 The pair set has the paper profile's shape (1,000 reference rollouts of 150
 steps, about 5,000 success-versus-failure pairs); the values are random, since
@@ -13,17 +13,22 @@ seed code did; labcore caches the reference once and evaluates all 64 segments
 of a minibatch in one pass, in float32 (the default, used for every committed
 result) and with the forward pass in bfloat16 (``precision="bfloat16"``,
 :func:`labcore.training.bfloat16_mean`; it pays off on CPUs with AMX tiles).
+All three run in one process with the same allocator settings
+(:func:`labcore.allocator.keep_freed_memory`) and after the same warm-up, and
+are repeated, interleaved; the medians are reported.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from dataclasses import replace
 
 import torch
 
 from labcore import objectives as obj
+from labcore.allocator import keep_freed_memory
 from labcore.models import GaussianMLPPolicy
 from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
 
@@ -72,31 +77,43 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=5000)
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; medians are reported")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    # Same process, same allocator settings for all three (the trainer sets them; set them for the loop too).
+    keep_freed_memory()
     torch.manual_seed(0)
     reference = GaussianMLPPolicy()
     data, pairs = make_data(args.episodes, args.steps, args.pairs)
     cfg = PreferenceConfig(method="dpo", epochs=1)
-    start = time.perf_counter()
-    per_pair_loop_epoch(reference, data, pairs, cfg)
-    loop = time.perf_counter() - start
-    start = time.perf_counter()
-    train_preferences(reference, data, pairs, cfg, progress=False)
-    batched = time.perf_counter() - start
-    start = time.perf_counter()
-    train_preferences(reference, data, pairs, replace(cfg, precision="bfloat16"), progress=False)
-    batched_bf16 = time.perf_counter() - start
-    print(f"one DPO epoch over {len(pairs)} pairs ({args.steps} steps each), torch threads {torch.get_num_threads()}:")
+    # The first Adam imports torch._dynamo (~1.5 s): pay it before any clock starts, so it flatters neither side.
+    torch.optim.Adam(reference.parameters())
+    runs = {
+        "loop": lambda: per_pair_loop_epoch(reference, data, pairs, cfg),
+        "batched": lambda: train_preferences(reference, data, pairs, cfg, progress=False),
+        "batched_bf16": lambda: train_preferences(reference, data, pairs, replace(cfg, precision="bfloat16"), progress=False),
+    }
+    # Interleaved repeats, medians: this machine's timings drift by 20-30% over minutes (shared host).
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for repeat in range(args.repeats):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            run()
+            times[name].append(time.perf_counter() - start)
+        print(f"repeat {repeat + 1}/{args.repeats}: " + ", ".join(f"{n} {t[-1]:.1f} s" for n, t in times.items()), flush=True)
+    loop, batched, batched_bf16 = (statistics.median(times[n]) for n in runs)
+    print(f"one DPO epoch over {len(pairs)} pairs ({args.steps} steps each), torch threads {torch.get_num_threads()}, median of {args.repeats}:")
     print(f"  per-pair Python loop:         {loop:7.1f} s")
     print(f"  labcore, batched, float32:    {batched:7.1f} s  speed-up {loop / batched:.1f}x  (includes caching the reference and the before-training metrics)")
     print(f"  labcore, batched, bfloat16:   {batched_bf16:7.1f} s  speed-up {loop / batched_bf16:.1f}x")
     if args.out:
         from labcore.atomic import write_json_atomic
 
-        write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "loop_s": loop, "batched_s": batched, "speedup": loop / batched,
+        write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "repeats": args.repeats, "times_s": times,
+                                     "loop_s": loop, "batched_s": batched, "speedup": loop / batched,
                                      "batched_bf16_s": batched_bf16, "speedup_bf16": loop / batched_bf16,
-                                     "torch_threads": torch.get_num_threads(), "command": "python -m labcore.benchmarks.dpo_epoch"})
+                                     "torch_threads": torch.get_num_threads(),
+                                     "command": f"python -m labcore.benchmarks.dpo_epoch --repeats {args.repeats} --out {args.out}"})
 
 
 if __name__ == "__main__":
