@@ -5,7 +5,7 @@ PYTHON ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# Headless rendering everywhere; the test suite runs the smoke profile.
+# Headless rendering everywhere; the test suite runs the smoke profile, with viewers replaced by static previews.
 export MUJOCO_GL ?= egl
 
 .PHONY: install lab test clean
@@ -23,7 +23,7 @@ lab: install
 	$(BIN)/jupyter lab notebooks/
 
 test: install
-	LAB_PROFILE=smoke $(BIN)/python -m pytest
+	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest
 
 clean:
 	rm -rf $(VENV)

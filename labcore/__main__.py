@@ -1,4 +1,4 @@
-"""Command line of the lab: ``python -m labcore {collect,evaluate,train-bc} ...``."""
+"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,record} ...``."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     from labcore.calibration import calibrate
 
-    result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers)
+    result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers, args.max_steps)
     for target, sigma in result.targets.items():
         print(f"target {float(target):.0%}: noise {sigma:.3f} -> measured again {result.verified[target]:.1%}")
     write_json_atomic(args.out, dict(asdict(result), command=" ".join(["python -m labcore"] + sys.argv[1:])))
@@ -76,16 +76,38 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
         if not args.task or len(args.task) != 1:
             raise ValueError("metaworld-dpo needs exactly one --task, e.g. --task bin-picking-v3.")
-        result = reproduce_metaworld_dpo(args.task[0], args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir)
+        result = reproduce_metaworld_dpo(args.task[0], args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir, policy_dir=args.policy_dir)
+    elif args.experiment == "robosuite-dpo":
+        from labcore.lift import reproduce_robosuite_dpo
+
+        if args.task and args.task != ["Lift"]:
+            raise ValueError("robosuite-dpo runs on Lift only; leave out --task.")
+        result = reproduce_robosuite_dpo(args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir, policy_dir=args.policy_dir)
     elif args.experiment == "ppl-metaworld":
         from labcore.ppl_study import run_ppl_study
 
         result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, ppl-metaworld.")
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-metaworld.")
     result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from labcore.envs import check_env_id
+    from labcore.replay import record_rollouts
+    from labcore.rollouts import PolicySpec
+
+    check_env_id(args.env)
+    spec = PolicySpec.parse(args.policy, args.noise)
+    print(f"recording {args.episodes} episode(s) of {args.env} with {args.policy} -> {args.rrd}" + (f" and {args.html}" if args.html else ""))
+    rollouts = record_rollouts(args.env, spec, args.episodes, args.rrd, args.html, seed=args.seed,
+                               deterministic=True if args.deterministic else None, max_episode_steps=args.max_steps)
+    for i, r in enumerate(rollouts):
+        print(f"  episode {i}: {len(r.episode)} steps, return {r.episode.rewards.sum():.1f}, success {r.episode.succeeded}")
+    print(f"wrote {args.rrd} (open with: rerun {args.rrd})" + (f" and {args.html} (any browser, offline)" if args.html else ""))
     return 0
 
 
@@ -123,12 +145,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, help="episodes per noise level")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("reproduce", help="reproduce a seed experiment and write its result file")
-    p.add_argument("experiment", choices=["metaworld-dpo", "ppl-metaworld"],
-                   help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-metaworld: PPL vs CPL on policy-labelled data (notebook 04)")
+    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-metaworld"],
+                   help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-metaworld: PPL vs CPL on policy-labelled data (notebook 04); "
+                        "robosuite-dpo: both on Robosuite Lift (notebook 05)")
     p.add_argument("--task", nargs="+", default=None,
                    help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-metaworld: default, the profile's tasks)")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
@@ -136,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--out", required=True)
     p.add_argument("--rrd-dir", default=None, help="stream each method's training curves to Rerun recordings in this folder")
+    p.add_argument("--policy-dir", default=None, help="keep every final policy as <dir>/<method>.pt (metaworld-dpo, robosuite-dpo)")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")
@@ -144,6 +169,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=60)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_bc)
+
+    p = sub.add_parser("record", help="record rollouts as a Rerun recording (and a Meshcat HTML page)")
+    p.add_argument("--env", required=True, help="environment id, e.g. metaworld/bin-picking-v3")
+    p.add_argument("--policy", required=True, help="'scripted' or a checkpoint path")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--rrd", required=True, help="recording to write (.rrd); replay with `rerun FILE.rrd`")
+    p.add_argument("--html", default=None, help="also write a self-contained Meshcat page animating the episodes")
+    p.add_argument("--noise", type=float, default=None, help="Gaussian action noise std (scripted default 0; checkpoint default: deterministic)")
+    p.add_argument("--deterministic", action="store_true", help="act with the mean even if the policy has noise")
+    p.add_argument("--seed", type=int, default=0, help="benchmark seed of the goals (goal i of seed s) and the episodes' noise")
+    p.add_argument("--max-steps", type=int, default=150)
+    p.set_defaults(func=cmd_record)
     return parser
 
 

@@ -18,9 +18,10 @@ import numpy as np
 from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
 
 
-def success_rate(env_id: str, noise_std: float, n_episodes: int, seed: int, workers: int | None = None, progress: bool = False) -> float:
+def success_rate(env_id: str, noise_std: float, n_episodes: int, seed: int, workers: int | None = None, progress: bool = False,
+                 max_episode_steps: int = 150) -> float:
     """Share of ``n_episodes`` noisy scripted episodes that succeed."""
-    jobs = collection_jobs(env_id, n_episodes, seed)
+    jobs = collection_jobs(env_id, n_episodes, seed, max_episode_steps=max_episode_steps)
     episodes = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=workers, desc=f"noise {noise_std:g}", progress=progress)
     return float(np.mean([ep.succeeded for ep in episodes]))
 
@@ -47,12 +48,15 @@ class Calibration:
     """Target success rate -> chosen noise level."""
     verified: dict[str, float]
     """Target -> success rate measured again at the chosen level, on new episodes."""
+    max_episode_steps: int = 150
+    """Episode length used."""
 
 
-def calibrate(env_id: str, targets: list[float], noise_levels: list[float], n_episodes: int, seed: int, workers: int | None = None) -> Calibration:
+def calibrate(env_id: str, targets: list[float], noise_levels: list[float], n_episodes: int, seed: int, workers: int | None = None,
+              max_episode_steps: int = 150) -> Calibration:
     from tqdm.auto import tqdm
 
-    rates = [success_rate(env_id, s, n_episodes, seed, workers) for s in tqdm(noise_levels, desc=f"calibrating {env_id}")]
+    rates = [success_rate(env_id, s, n_episodes, seed, workers, max_episode_steps=max_episode_steps) for s in tqdm(noise_levels, desc=f"calibrating {env_id}")]
     chosen = {f"{t:g}": noise_for_target(np.array(noise_levels), np.array(rates), t) for t in targets}
-    verified = {k: success_rate(env_id, s, n_episodes, seed + 1, workers) for k, s in chosen.items()}
-    return Calibration(env_id, list(map(float, noise_levels)), rates, n_episodes, chosen, verified)
+    verified = {k: success_rate(env_id, s, n_episodes, seed + 1, workers, max_episode_steps=max_episode_steps) for k, s in chosen.items()}
+    return Calibration(env_id, list(map(float, noise_levels)), rates, n_episodes, chosen, verified, max_episode_steps)

@@ -12,8 +12,22 @@
     dm_control has no success flag; ``info["success"]`` is set when the step's
     reward reaches ``success_reward`` = 0.9 (point_mass pays about 1 inside the
     target, slightly less when the control effort is large).
-``robosuite/<task>``
-    Reserved for the Robosuite issue; not available yet.
+``robosuite/Lift``
+    Robosuite 1.5.1's Lift with the Panda arm: low-dimensional observations,
+    no renderer, no cameras, dense reward shaping (reward in [0, 1] per step),
+    control at 20 Hz through the default OSC_POSE controller (7-d actions in
+    [-1, 1]: position and axis-angle deltas, then the gripper, -1 open, +1
+    closed), ``hard_reset=False`` (a hard reset rebuilds the simulation, about
+    1 s). ``info["success"]`` is robosuite's own check (the cube more than 4 cm
+    above the table). The observation is the flat concatenation, in this
+    order, of ``ROBOSUITE_OBS_KEYS`` (42 numbers). Robosuite 1.5.1 draws the
+    cube's size (when the model is built), its placement and the arm's initial
+    joint noise (on reset) from numpy's *global* generator: the model is built
+    under a fixed seed (``MODEL_SEED``), so every process simulates the same
+    cube, and ``reset(seed=s)`` seeds the generator with ``s`` for the reset
+    only and restores its previous state, so episodes are reproducible and
+    nothing else is disturbed. ``goal`` is not used (Lift has one task; the seed varies the
+    cube's pose).
 
 Every environment returned is a ``gymnasium.Env`` whose ``info`` has
 ``success`` on every step and which exposes the raw MuJoCo ``MjModel`` and
@@ -23,6 +37,7 @@ package is missing, raises an error that lists the valid ids or the fix.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass
 
@@ -37,6 +52,16 @@ LAB_METAWORLD_TASKS = (
 )
 DEFAULT_MAX_EPISODE_STEPS = 150
 GOALS_PER_SEED = 50
+
+
+ROBOSUITE_TASKS = ("Lift",)
+#: Observation layout of ``robosuite/Lift`` (name, size), concatenated in this order.
+ROBOSUITE_OBS_KEYS: tuple[tuple[str, int], ...] = (
+    ("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2), ("robot0_gripper_qvel", 2),
+    ("robot0_joint_pos_cos", 7), ("robot0_joint_pos_sin", 7), ("robot0_joint_vel", 7),
+    ("cube_pos", 3), ("cube_quat", 4), ("gripper_to_cube_pos", 3),
+)
+ROBOSUITE_CONTROL_FREQ = 20
 
 
 class UnknownEnvironmentError(ValueError):
@@ -71,7 +96,8 @@ def dmc_task_names() -> tuple[str, ...]:
 
 def valid_env_ids() -> list[str]:
     """Every id :func:`make_env` accepts."""
-    return [METAWORLD_PREFIX + t for t in metaworld_task_names()] + [DMC_PREFIX + t for t in dmc_task_names()]
+    return ([METAWORLD_PREFIX + t for t in metaworld_task_names()] + [DMC_PREFIX + t for t in dmc_task_names()]
+            + [ROBOSUITE_PREFIX + t for t in ROBOSUITE_TASKS])
 
 
 def _unknown(env_id: str, hint: str) -> UnknownEnvironmentError:
@@ -135,9 +161,9 @@ class DMControlEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)
         if seed is not None:
-            from dm_control import suite
-
-            self._env = suite.load(self._domain, self._task, task_kwargs={"random": np.random.RandomState(seed)})
+            # Re-seed the task in place (same initial states as a fresh suite.load with this seed): the physics
+            # object must survive resets, since viewers hold its MjModel / MjData (mujoco_handles).
+            self._env.task._random = np.random.RandomState(seed)
         step = self._env.reset()
         return self._flat(step.observation), {"success": False}
 
@@ -150,6 +176,86 @@ class DMControlEnv(gym.Env):
     @property
     def physics(self):
         return self._env.physics
+
+
+class RobosuiteEnv(gym.Env):
+    """A Robosuite task as a gymnasium environment (flat float64 observations, see the module docstring)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str, horizon: int):
+        import robosuite
+
+        self._task = task
+        # Building the model draws the cube's size from numpy's global generator: draw it under a fixed seed,
+        # so every process (every rollout worker) simulates the same cube.
+        with _quiet(), _global_numpy_seed(MODEL_SEED):
+            self._env = robosuite.make(
+                task, robots="Panda", has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+                use_object_obs=True, reward_shaping=True, control_freq=ROBOSUITE_CONTROL_FREQ, horizon=horizon,
+                ignore_done=True, hard_reset=False,
+            )
+        low, high = self._env.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        size = sum(n for _, n in ROBOSUITE_OBS_KEYS)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float64)
+
+    @staticmethod
+    def _flat(observation: dict) -> np.ndarray:
+        parts = []
+        for key, size in ROBOSUITE_OBS_KEYS:
+            value = np.asarray(observation[key], dtype=np.float64).ravel()
+            if value.shape != (size,):
+                raise RuntimeError(f"robosuite observation {key!r} has {value.size} numbers, expected {size}: is robosuite 1.5.1 installed?")
+            parts.append(value)
+        return np.concatenate(parts)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        with _global_numpy_seed(seed):
+            observation = self._env.reset()
+        return self._flat(observation), {"success": False}
+
+    def step(self, action):
+        observation, reward, _, info = self._env.step(np.asarray(action, dtype=np.float64))
+        info = dict(info, success=bool(self._env._check_success()))
+        return self._flat(observation), float(reward), False, False, info
+
+    @property
+    def sim(self):
+        return self._env.sim
+
+
+MODEL_SEED = 0
+"""Seed under which Robosuite builds its model (the cube's size is drawn then)."""
+
+
+@contextlib.contextmanager
+def _global_numpy_seed(seed: int | None):
+    """Seed numpy's global generator for the block (Robosuite 1.5.1 draws from it), then restore its state."""
+    state = np.random.get_state()
+    if seed is not None:
+        np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Robosuite prints controller and macro notices on construction; keep notebooks readable."""
+    import io
+    import logging
+
+    logger = logging.getLogger("robosuite_logs")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 def check_env_id(env_id: str) -> tuple[str, str]:
@@ -169,8 +275,12 @@ def check_env_id(env_id: str) -> tuple[str, str]:
             raise _unknown(env_id, f"the dm_control suite has no task {name!r}")
         return "dmc", name
     if env_id.startswith(ROBOSUITE_PREFIX):
-        raise _unknown(env_id, "Robosuite environments are not wired into the factory yet")
-    raise _unknown(env_id, "the prefix is not one of metaworld/, dmc/")
+        task = env_id[len(ROBOSUITE_PREFIX):]
+        _require("robosuite", "robosuite")
+        if task not in ROBOSUITE_TASKS:
+            raise _unknown(env_id, f"the lab wires up Robosuite's {', '.join(ROBOSUITE_TASKS)}, not {task!r}")
+        return "robosuite", task
+    raise _unknown(env_id, "the prefix is not one of metaworld/, dmc/, robosuite/")
 
 
 def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS) -> gym.Env:
@@ -187,6 +297,8 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
         env.set_task(benchmark.train_tasks[goal])
         env.max_path_length = max(env.max_path_length, max_episode_steps)
         return gym.wrappers.TimeLimit(MetaWorldSuccess(env), max_episode_steps=max_episode_steps)
+    if simulator == "robosuite":
+        return gym.wrappers.TimeLimit(RobosuiteEnv(name, horizon=max_episode_steps), max_episode_steps=max_episode_steps)
     domain, task = name.split("-", 1)
     return gym.wrappers.TimeLimit(DMControlEnv(domain, task, goal), max_episode_steps=max_episode_steps)
 
@@ -202,11 +314,19 @@ def make_env_from_spec(spec: EnvSpec) -> gym.Env:
     return make_env(spec.env_id, goal=spec.goal, benchmark_seed=spec.benchmark_seed, max_episode_steps=spec.max_episode_steps)
 
 
+def visual_geom_groups(env_id: str) -> tuple[int, ...]:
+    """The geom groups the simulator's own viewer shows: MuJoCo's default 0-2, but 1-2 for Robosuite,
+    which keeps its collision geoms in group 0 and hides them (``render_collision_mesh=False``)."""
+    return (1, 2) if env_id.startswith(ROBOSUITE_PREFIX) else (0, 1, 2)
+
+
 def mujoco_handles(env: gym.Env):
     """The raw ``(mujoco.MjModel, mujoco.MjData)`` behind any factory environment (for visualisation)."""
     base = env.unwrapped
     if isinstance(base, DMControlEnv):
         return base.physics.model.ptr, base.physics.data.ptr
+    if isinstance(base, RobosuiteEnv):
+        return base.sim.model._model, base.sim.data._data
     if hasattr(base, "model") and hasattr(base, "data"):
         return base.model, base.data
     raise TypeError(f"{type(base).__name__} exposes no MuJoCo model and data")

@@ -123,10 +123,92 @@ class PointMassPD:
         return mean, np.full(2, self.noise_std)
 
 
+class LiftScripted:
+    """A scripted expert for ``robosuite/Lift``: reach above the cube, descend, close the gripper, lift.
+
+    Stateless (the phase is read off the observation, so any state can be
+    handed to it): with ``d`` the cube's position minus the gripper's,
+
+    * **lift** when holding the cube (near it, fingers closer than
+      ``grasp_width`` and no longer moving) or when the cube is already up:
+      gripper closed, move up to ``lift_to`` (world height in metres; the
+      table top is at 0.8), centred on the cube;
+    * **reach** while horizontally farther than ``descend_radius``: go to a
+      point ``hover`` metres above the cube, gripper open;
+    * **descend** while above the cube's centre by more than ``z_tolerance``
+      (or off-centre by more than ``xy_tolerance``): go to the cube's centre,
+      gripper open;
+    * **grasp** at the cube: close the gripper and hold still.
+
+    Position commands are ``clip(gain * error, -1, 1)`` for OSC_POSE's position
+    deltas (full scale 5 cm per step). The rotation command steers the gripper
+    back to pointing straight down (``DOWN``, quaternion ``x, y, z, w``),
+    ``clip(rot_gain * rotvec / 0.5, -1, 1)`` with ``rotvec`` the axis-angle of
+    the orientation error (full scale 0.5 rad): without it, action noise on
+    the rotation dimensions would accumulate into a tilted gripper. The
+    observation layout is ``labcore.envs.ROBOSUITE_OBS_KEYS``.
+    """
+
+    EEF, EEF_QUAT, GRIPPER, GRIPPER_VEL, CUBE = slice(0, 3), slice(3, 7), slice(7, 9), slice(9, 11), slice(32, 35)
+    DOWN = np.array([1.0, 0.0, 0.0, 0.0])
+    """Gripper pointing down (180 degrees about x), ``x, y, z, w``: the orientation at reset."""
+
+    def __init__(self, noise_std: float, gain: float = 10.0, rot_gain: float = 0.5, hover: float = 0.06, descend_radius: float = 0.02,
+                 xy_tolerance: float = 0.01, z_tolerance: float = 0.01, grasp_width: float = 0.075, lift_to: float = 1.0):
+        if not np.isfinite(noise_std) or noise_std < 0:
+            raise ValueError(f"noise_std must be a finite number >= 0; got {noise_std}.")
+        self.noise_std = float(noise_std)
+        self.gain, self.rot_gain, self.hover, self.descend_radius = gain, rot_gain, hover, descend_radius
+        self.xy_tolerance, self.z_tolerance, self.grasp_width, self.lift_to = xy_tolerance, z_tolerance, grasp_width, lift_to
+        self.policy_id = f"scripted/lift/noise={self.noise_std:g}"
+
+    def phase(self, obs: np.ndarray) -> str:
+        """``'lift'``, ``'reach'``, ``'descend'`` or ``'grasp'`` (see the class docstring)."""
+        eef, cube = obs[self.EEF], obs[self.CUBE]
+        d = cube - eef
+        xy = float(np.linalg.norm(d[:2]))
+        width = float(obs[self.GRIPPER][0] - obs[self.GRIPPER][1])
+        settled = float(np.abs(obs[self.GRIPPER_VEL]).max()) < 0.01  # the fingers stopped: closed on the cube
+        near = xy < 2 * self.xy_tolerance and abs(d[2]) < 3 * self.z_tolerance
+        if (near and width < self.grasp_width and settled) or d[2] > 0.02:  # cube held, or higher than the gripper: it is up
+            return "lift"
+        if xy > self.descend_radius:
+            return "reach"
+        if -d[2] > self.z_tolerance or xy > self.xy_tolerance:
+            return "descend"
+        return "grasp"
+
+    def rotation_command(self, quat_xyzw: np.ndarray) -> np.ndarray:
+        """Axis-angle command turning the gripper back to ``DOWN``, in [-1, 1]^3."""
+        from scipy.spatial.transform import Rotation
+
+        error = (Rotation.from_quat(self.DOWN) * Rotation.from_quat(quat_xyzw).inv()).as_rotvec()
+        return np.clip(self.rot_gain * error / 0.5, -1.0, 1.0)
+
+    def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(obs, dtype=np.float64)
+        eef, cube = obs[self.EEF], obs[self.CUBE]
+        phase = self.phase(obs)
+        target, gripper = cube.copy(), -1.0
+        if phase == "lift":
+            target[2], gripper = self.lift_to, 1.0
+        elif phase == "reach":
+            target[2] = cube[2] + self.hover
+        elif phase == "grasp":
+            target, gripper = eef, 1.0
+        mean = np.zeros(7)
+        mean[:3] = np.clip(self.gain * (target - eef), -1.0, 1.0)
+        mean[3:6] = self.rotation_command(obs[self.EEF_QUAT])
+        mean[6] = gripper
+        return mean, np.full(7, self.noise_std)
+
+
 def scripted_policy(env_id: str, noise_std: float) -> BehaviourPolicy:
     """The scripted expert the lab uses for ``env_id``, with Gaussian noise ``noise_std``."""
     if env_id.startswith("metaworld/"):
         return NoisyScriptedPolicy(env_id[len("metaworld/"):], noise_std)
     if env_id.startswith("dmc/point_mass-"):
         return PointMassPD(noise_std)
-    raise ValueError(f"no scripted expert for {env_id!r}; scripted experts exist for metaworld/<task> and dmc/point_mass-*.")
+    if env_id == "robosuite/Lift":
+        return LiftScripted(noise_std)
+    raise ValueError(f"no scripted expert for {env_id!r}; scripted experts exist for metaworld/<task>, dmc/point_mass-* and robosuite/Lift.")

@@ -82,6 +82,10 @@ class StudyScale:
     """Goals per evaluation seed."""
     methods: tuple[str, ...] = STUDY_METHODS
     """Which of ``STUDY_METHODS`` to run (the paper profile leaves out the two ablations to fit its time budget)."""
+    max_episode_steps: int = 150
+    """Episode length of the datasets and the evaluation."""
+    bc_log_std: float = -1.0
+    """Fixed log std of the label-free BC start (and of every policy fine-tuned from it)."""
 
 
 SCALES = {
@@ -110,25 +114,33 @@ were chosen after one probe on the lab-profile bin-picking data (see notebook 04
 show what the other choices do."""
 
 
+def task_env_id(task: str) -> str:
+    """``bin-picking-v3`` -> ``metaworld/bin-picking-v3``; a full id (``robosuite/Lift``) is kept."""
+    return task if "/" in task else f"metaworld/{task}"
+
+
 def noise_levels(task: str) -> dict[str, float]:
-    """The calibrated noise for 50% and 20% success, read from ``assets/results``."""
-    path = RESULTS_DIR / f"noise_calibration_{task}.json"
+    """The calibrated noise for 50% and 20% success, read from ``assets/results/noise_calibration_<name>.json``."""
+    env_id = task_env_id(task)
+    path = RESULTS_DIR / f"noise_calibration_{env_id.split('/')[-1]}.json"
     if not path.is_file():
         raise FileNotFoundError(
             f"no noise calibration for {task} at {path}; make it with "
-            f"`python -m labcore calibrate --env metaworld/{task} --out {path}`."
+            f"`python -m labcore calibrate --env {env_id} --out {path}`."
         )
     targets = json.loads(path.read_text())["targets"]
     return {"0.5": float(targets["0.5"]), "0.2": float(targets["0.2"])}
 
 
-def collect_study_datasets(task: str, episodes: int, seed: int, workers: int | None = None, progress: bool = True) -> dict[str, list[Episode]]:
+def collect_study_datasets(task: str, episodes: int, seed: int, workers: int | None = None, progress: bool = True,
+                           max_episode_steps: int = 150) -> dict[str, list[Episode]]:
     """The homogeneous and heterogeneous datasets of one task (episode ids set to their position)."""
-    env_id = f"metaworld/{task}"
+    env_id = task_env_id(task)
     sigma = noise_levels(task)
-    homogeneous = run_jobs(collection_jobs(env_id, episodes, seed), [PolicySpec("scripted", sigma["0.5"])], workers, "homogeneous data", progress)
+    homogeneous = run_jobs(collection_jobs(env_id, episodes, seed, max_episode_steps=max_episode_steps), [PolicySpec("scripted", sigma["0.5"])],
+                           workers, "homogeneous data", progress)
     mixed = [k % 2 for k in range(episodes)]  # alternate the two behaviour policies
-    heterogeneous = run_jobs(collection_jobs(env_id, episodes, seed + 1, policy_indices=mixed),
+    heterogeneous = run_jobs(collection_jobs(env_id, episodes, seed + 1, policy_indices=mixed, max_episode_steps=max_episode_steps),
                              [PolicySpec("scripted", sigma["0.2"]), PolicySpec("scripted", sigma["0.5"])], workers, "heterogeneous data", progress)
     for data in (homogeneous, heterogeneous):
         for i, ep in enumerate(data):
@@ -149,11 +161,15 @@ def pooled(successes: list[int], episodes: list[int]) -> dict:
     return {"success_rate": s / n, "ci95": list(wilson_interval(s, n)), "episodes": n}
 
 
-def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, tasks: tuple[str, ...] | None = None) -> dict:
-    """Run the study; returns the result record (per task, dataset and method)."""
+def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, tasks: tuple[str, ...] | None = None,
+                  scale: StudyScale | None = None, experiment: str = "ppl-metaworld") -> dict:
+    """Run the study; returns the result record (per task, dataset and method).
+
+    ``scale`` replaces the profile's (``SCALES[profile]``), e.g. for Robosuite Lift (:mod:`labcore.lift`).
+    """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
-    scale = SCALES[profile]
+    scale = scale if scale is not None else SCALES[profile]
     tasks = tuple(tasks) if tasks is not None else scale.tasks
     for task in tasks:
         noise_levels(task)  # fail before any work if a calibration is missing
@@ -165,10 +181,10 @@ def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progr
             print(text, flush=True)
 
     for task in tasks:
-        env_id = f"metaworld/{task}"
+        env_id = task_env_id(task)
         clock = time.perf_counter()
         say(f"== {task}: collecting {scale.episodes} episodes per dataset")
-        datasets = collect_study_datasets(task, scale.episodes, seed, workers, progress)
+        datasets = collect_study_datasets(task, scale.episodes, seed, workers, progress, scale.max_episode_steps)
         timings[f"{task}/collect"] = time.perf_counter() - clock
         results[task] = {"noise": noise_levels(task), "datasets": {}}
         for kind, episodes in datasets.items():
@@ -179,7 +195,7 @@ def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progr
             for s in range(seed, seed + scale.seeds):
                 clock = time.perf_counter()
                 say(f"-- {task} / {kind} / training seed {s}")
-                reference, _ = train_bc(episodes, BCConfig(epochs=scale.bc_epochs, seed=s, successful_only=False, target="executed_action"), progress)
+                reference, _ = train_bc(episodes, BCConfig(epochs=scale.bc_epochs, seed=s, successful_only=False, target="executed_action", log_std=scale.bc_log_std), progress)
                 pairs = return_labelled_pairs(episodes, scale.pairs, np.random.default_rng([seed, s]))
                 index = PairIndex.from_pairs(pairs, episodes, data.obs.shape[1])
                 policies = {"bc": reference}
@@ -194,7 +210,7 @@ def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progr
                     for name, policy in policies.items():
                         path = save_policy(policy, Path(tmp) / f"{name}.pt")
                         ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals,
-                                      workers=workers, progress=False)
+                                      workers=workers, max_episode_steps=scale.max_episode_steps, progress=False)
                         entry = {"seed": s, "pairs": len(index), "successes": int(ev.successes.sum()), **ev.as_dict()}
                         if name in histories:
                             last = histories[name][-1]
@@ -208,7 +224,7 @@ def run_ppl_study(profile: str, seed: int = 0, workers: int | None = None, progr
                 entry.update(pooled([r["successes"] for r in entry["per_seed"]], [r["episodes"] for r in entry["per_seed"]]))
             results[task]["datasets"][kind] = cell
     return {
-        "experiment": "ppl-metaworld", "profile": profile, "seed": seed, "scale": asdict(scale), "segment_length": SEGMENT_LENGTH,
+        "experiment": experiment, "profile": profile, "seed": seed, "scale": asdict(scale), "segment_length": SEGMENT_LENGTH,
         "fine_tune": FINE_TUNE, "method_settings": METHOD_SETTINGS,
         "labels": "true segment return (oracle), ties dropped",
         "selection": "final policy of each method; evaluation seeds 0.. are disjoint from the data's 1000..",

@@ -82,6 +82,8 @@ class PPOConfig:
     """Weight of the policy entropy bonus (no effect when the log std is fixed)."""
     grad_clip: float = 0.5
     """Gradient-norm clip of both networks."""
+    max_episode_steps: int = 150
+    """Length of the rollouts (the environment's episode length)."""
     value_warmup_epochs: int = 20
     """Value-only passes on the first iteration's data before any policy step, so early advantages are not value noise."""
     seed: int = 0
@@ -176,7 +178,7 @@ def ppo_finetune(
         for it in bar:
             # workers rebuild the current policy from a checkpoint: same sampling code as every other rollout
             path = save_policy(policy, Path(tmp) / f"ppo_{it}.pt")
-            jobs = collection_jobs(env_id, cfg.episodes_per_iteration, seed=cfg.seed * 1000 + it)
+            jobs = collection_jobs(env_id, cfg.episodes_per_iteration, seed=cfg.seed * 1000 + it, max_episode_steps=cfg.max_episode_steps)
             episodes = run_jobs(jobs, [PolicySpec("checkpoint", None, str(path))], workers, progress=False)
             batch = _stack(episodes)
             with torch.no_grad():

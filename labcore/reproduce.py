@@ -68,6 +68,10 @@ class ReproduceScale:
     """PPO on the learned reward: rollout-and-update rounds (the seed's 60)."""
     ppo_episodes: int = 64
     """PPO: episodes per round (the seed's 64)."""
+    max_episode_steps: int = 150
+    """Episode length (the seed report's 150 on Meta-World)."""
+    bc_log_std: float = -1.0
+    """Fixed log std of the BC policy (and so of every policy fine-tuned from it): the noise of its stochastic rollouts."""
 
 
 SCALES = {
@@ -96,16 +100,27 @@ def curve_loggers(rrd_dir: str | Path | None, env_id: str, profile: str, method:
 
 def reproduce_metaworld_dpo(
     task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, rrd_dir: str | Path | None = None,
+    policy_dir: str | Path | None = None,
 ) -> dict:
-    """Run the whole pipeline for one Meta-World task; returns the result record.
-
-    With ``rrd_dir``, each preference method's training curves stream to
-    ``<rrd_dir>/<task>_<profile>_<method>.rrd`` (open with ``rerun FILE.rrd``).
-    """
+    """Run the whole pipeline for one Meta-World task; returns the result record (see :func:`reproduce_dpo`)."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     env_id = task if task.startswith("metaworld/") else f"metaworld/{task}"
-    scale = SCALES[profile]
+    return reproduce_dpo(env_id, profile, SCALES[profile], "metaworld-dpo", seed, workers, progress, rrd_dir, policy_dir)
+
+
+def reproduce_dpo(
+    env_id: str, profile: str, scale: ReproduceScale, experiment: str, seed: int = 0, workers: int | None = None, progress: bool = True,
+    rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None,
+) -> dict:
+    """Run the whole pipeline for one environment at one scale; returns the result record.
+
+    With ``rrd_dir``, each preference method's training curves stream to
+    ``<rrd_dir>/<task>_<profile>_<method>.rrd`` (open with ``rerun FILE.rrd``).
+    With ``policy_dir``, every final policy is kept as ``<policy_dir>/<method>.pt``
+    (``bc.pt`` is the reference), e.g. for the replay notebook.
+    """
+    steps = scale.max_episode_steps
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -120,15 +135,16 @@ def reproduce_metaworld_dpo(
             print(text, flush=True)
 
     say(f"[1/5] {scale.demos} demonstrations of {env_id}")
-    demos = run_jobs(collection_jobs(env_id, scale.demos, seed), [PolicySpec("scripted", scale.demo_noise)], workers, "demonstrations", progress)
+    demos = run_jobs(collection_jobs(env_id, scale.demos, seed, max_episode_steps=steps), [PolicySpec("scripted", scale.demo_noise)], workers, "demonstrations", progress)
     lap("demonstrations")
     say("[2/5] behaviour cloning")
-    reference, bc_history = train_bc(demos, BCConfig(epochs=scale.bc_epochs, seed=seed), progress)
+    reference, bc_history = train_bc(demos, BCConfig(epochs=scale.bc_epochs, seed=seed, log_std=scale.bc_log_std), progress)
     lap("bc")
     with tempfile.TemporaryDirectory() as tmp:
         ref_path = save_policy(reference, Path(tmp) / "bc.pt")
         say(f"[3/5] {scale.rollouts} rollouts of the reference and seed-2 pairs")
-        rollouts = run_jobs(collection_jobs(env_id, scale.rollouts, seed + 1), [PolicySpec("checkpoint", None, str(ref_path))], workers, "reference rollouts", progress)
+        rollouts = run_jobs(collection_jobs(env_id, scale.rollouts, seed + 1, max_episode_steps=steps), [PolicySpec("checkpoint", None, str(ref_path))],
+                            workers, "reference rollouts", progress)
         for i, ep in enumerate(rollouts):
             ep.episode_id = i
         pairs = seed2_episode_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
@@ -155,7 +171,7 @@ def reproduce_metaworld_dpo(
         lap("train_rlhf_rwr")
         say(f"      PPO on the learned reward: {scale.ppo_iterations} rounds of {scale.ppo_episodes} episodes")
         callbacks = curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo")
-        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed)
+        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed, max_episode_steps=steps)
         policies["rlhf_ppo"], histories["rlhf_ppo"] = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
         for cb in callbacks:
             cb.close()
@@ -163,8 +179,9 @@ def reproduce_metaworld_dpo(
         say(f"[5/5] evaluating {len(policies)} policies on {scale.eval_seeds} x {scale.eval_goals} goals")
         methods = {}
         for name, policy in policies.items():
-            path = save_policy(policy, Path(tmp) / f"{name}.pt")
-            ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers, progress=progress)
+            path = save_policy(policy, Path(policy_dir or tmp) / f"{name}.pt")
+            ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers,
+                          max_episode_steps=steps, progress=progress)
             entry = ev.as_dict()
             if name == "rlhf_ppo":
                 h = histories[name]
@@ -176,7 +193,7 @@ def reproduce_metaworld_dpo(
             say(f"      {name:>13}: success {ev.success_rate:.1%} (95% CI {ev.ci95[0]:.1%}-{ev.ci95[1]:.1%})")
         lap("evaluation")
     return {
-        "experiment": "metaworld-dpo", "env_id": env_id, "profile": profile, "seed": seed, "scale": asdict(scale),
+        "experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": asdict(scale),
         "selection": "final policy of each method; evaluation seeds 0.. are disjoint from the training data's 1000..",
         "reference": {"demo_success_rate": float(np.mean([d.succeeded for d in demos])), "bc_final_mse": bc_history[-1],
                       "rollout_success_rate": float(np.mean([r.succeeded for r in rollouts]))},

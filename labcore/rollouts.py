@@ -20,7 +20,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -128,10 +128,16 @@ class Episode:
         return float(np.sum(self.rewards * gamma ** np.arange(len(self.rewards))))
 
 
-def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob) -> Episode:
-    """Roll out one episode of ``policy`` in ``env`` as ``job`` describes."""
+def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob, on_step: Callable[[int], None] | None = None) -> Episode:
+    """Roll out one episode of ``policy`` in ``env`` as ``job`` describes.
+
+    ``on_step(t)``, if given, is called after the reset (``t = 0``) and after
+    every step ``t = 1..T``, e.g. to capture the simulator state for a viewer.
+    """
     rng = np.random.default_rng(job.seed)
     obs, _ = env.reset(seed=job.seed)
+    if on_step is not None:
+        on_step(0)
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
     observations, records, rewards, terms, truncs, success = [np.asarray(obs, np.float64)], [], [], [], [], []
     while True:
@@ -143,6 +149,8 @@ def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob) -> Episode:
         terms.append(terminated)
         truncs.append(truncated)
         success.append(bool(info.get("success", False)))
+        if on_step is not None:
+            on_step(len(records))
         if terminated or truncated:
             break
     return Episode(
@@ -167,7 +175,10 @@ _POLICIES: dict = {}
 
 
 def _env_for(spec: EnvSpec):
-    key = (spec.env_id, spec.benchmark_seed, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+    if spec.env_id.startswith("robosuite/"):  # one task, no goal list: the episode seed places the cube (and building costs ~5 s)
+        key = (spec.env_id, spec.max_episode_steps)
+    else:
+        key = (spec.env_id, spec.benchmark_seed, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
     if key not in _ENVS:
         _ENVS[key] = make_env_from_spec(spec)
     env = _ENVS[key]
@@ -211,6 +222,8 @@ def run_jobs(
         _init_worker()
         return [_run_job(p) for p in tqdm(payload, desc=desc, disable=not progress)]
     chunksize = max(1, min(GOALS_PER_SEED, len(jobs) // (4 * workers)))
+    for spec in {job.env for job in jobs if job.env.env_id.startswith("robosuite/")}:
+        _env_for(spec)  # build once here (~5 s); the forked workers inherit it instead of each building their own
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork"), initializer=_init_worker) as pool:
         return list(tqdm(pool.map(_run_job, payload, chunksize=chunksize), total=len(jobs), desc=desc, disable=not progress))
 

@@ -22,9 +22,33 @@ def test_unknown_ids_list_valid_ones(bad):
         make_env(bad)
 
 
-def test_robosuite_not_yet():
-    with pytest.raises(UnknownEnvironmentError, match="Robosuite"):
-        make_env("robosuite/Lift")
+def test_robosuite_unknown_task_is_named():
+    with pytest.raises(UnknownEnvironmentError, match="Stack"):
+        make_env("robosuite/Stack")
+
+
+def test_robosuite_lift_layout_seeding_and_handles():
+    from labcore.envs import ROBOSUITE_OBS_KEYS
+
+    env = make_env("robosuite/Lift", max_episode_steps=5)
+    assert env.observation_space.shape == (sum(n for _, n in ROBOSUITE_OBS_KEYS),) == (42,)
+    assert env.action_space.shape == (7,)
+    policy = scripted_policy("robosuite/Lift", 0.0)
+    a, b, c = rollout(env, policy, seed=7, steps=5), rollout(env, policy, seed=7, steps=5), rollout(env, policy, seed=8, steps=5)
+    np.testing.assert_array_equal(a, b)  # the seed fixes the cube's placement and the arm's initial noise
+    assert np.abs(a[0] - c[0]).max() > 1e-3
+    raw = env.unwrapped._env
+    offsets = np.cumsum([0] + [n for _, n in ROBOSUITE_OBS_KEYS])
+    obs = raw._get_observations()
+    for (key, n), start in zip(ROBOSUITE_OBS_KEYS, offsets):  # the documented layout is the real one
+        np.testing.assert_allclose(c[-1][start:start + n], obs[key], atol=1e-12)
+    model, data = mujoco_handles(env)
+    np.testing.assert_allclose(data.xpos[model.body("cube_main").id], c[-1][32:35], atol=1e-9)
+    state = np.random.get_state()[1].copy()
+    env.reset(seed=3)
+    np.testing.assert_array_equal(np.random.get_state()[1], state)  # numpy's global generator is left as it was
+    other = make_env("robosuite/Lift", max_episode_steps=5)  # another process's environment: the same cube
+    np.testing.assert_array_equal(rollout(other, policy, seed=7, steps=5), a)
 
 
 def test_valid_ids_include_the_lab_tasks():
@@ -32,6 +56,7 @@ def test_valid_ids_include_the_lab_tasks():
     for task in ("bin-picking-v3", "peg-insert-side-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3"):
         assert f"metaworld/{task}" in ids
     assert "dmc/point_mass-easy" in ids
+    assert "robosuite/Lift" in ids
 
 
 def test_metaworld_goal_selection_and_determinism():

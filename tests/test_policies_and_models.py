@@ -72,3 +72,54 @@ def test_checkpoint_round_trip(tmp_path):
         load_policy(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError):
         load_policy(tmp_path / "missing.pt")
+
+
+def lift_obs(eef, cube, width=0.08, finger_speed=0.0):
+    obs = np.zeros(42)
+    obs[0:3], obs[32:35] = eef, cube
+    obs[3:7] = [1.0, 0.0, 0.0, 0.0]  # gripper pointing down (x, y, z, w)
+    obs[7:9] = [width / 2, -width / 2]
+    obs[9:11] = [finger_speed, -finger_speed]
+    return obs
+
+
+def test_lift_controller_phases_by_hand():
+    from labcore.policies import LiftScripted
+
+    policy = LiftScripted(noise_std=0.2)
+    cube = np.array([0.0, 0.0, 0.82])
+    cases = {  # gripper position, finger opening, finger speed -> phase
+        "reach": (cube + [0.1, 0.0, 0.1], 0.08, 0.0),
+        "descend": (cube + [0.002, 0.0, 0.05], 0.08, 0.0),
+        "grasp": (cube + [0.0, 0.0, 0.003], 0.08, 0.0),
+        "lift": (cube + [0.0, 0.0, 0.003], 0.042, 0.0),
+    }
+    for expected, (eef, width, speed) in cases.items():
+        assert policy.phase(lift_obs(eef, cube, width, speed)) == expected
+    assert policy.phase(lift_obs(cube, cube, 0.06, 0.3)) == "grasp"  # fingers still closing: wait
+    mean, std = policy.action_distribution(lift_obs(*cases["reach"][:1], cube))
+    assert mean[6] == -1.0 and np.all(std == 0.2) and mean.shape == (7,)
+    np.testing.assert_allclose(mean[:3], [-1.0, 0.0, np.clip(10 * (0.06 - 0.1), -1, 1)])  # towards the hover point, clipped
+    np.testing.assert_allclose(mean[3:6], 0.0, atol=1e-12)  # already pointing down: no rotation
+    from scipy.spatial.transform import Rotation
+
+    tilted = (Rotation.from_rotvec([0.1, 0.0, 0.0]) * Rotation.from_quat(LiftScripted.DOWN)).as_quat()
+    np.testing.assert_allclose(policy.rotation_command(tilted), [-0.1, 0.0, 0.0], atol=1e-9)  # rot_gain 0.5 x (-0.1 rad) / 0.5 rad
+    mean, _ = policy.action_distribution(lift_obs(cases["lift"][0], cube, 0.042))
+    assert mean[6] == 1.0 and mean[2] == 1.0  # closed, going up to lift_to = 1.0 m
+    with pytest.raises(ValueError, match="noise_std"):
+        LiftScripted(-1.0)
+
+
+def test_lift_controller_lifts_the_cube():
+    from labcore.envs import make_env
+
+    env = make_env("robosuite/Lift", max_episode_steps=100)
+    policy = scripted_policy("robosuite/Lift", 0.0)
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        lifted = False
+        for _ in range(100):
+            obs, _, _, truncated, info = env.step(policy.action_distribution(obs)[0])
+            lifted |= info["success"]
+        assert lifted, f"seed {seed}"

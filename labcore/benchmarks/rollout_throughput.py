@@ -1,11 +1,12 @@
 """Collection and evaluation throughput against a plain loop, and against raw ``mujoco.mj_step``.
 
-    python -m labcore.benchmarks.rollout_throughput [--env metaworld/bin-picking-v3] [--episodes 100] [--out FILE.json]
+    python -m labcore.benchmarks.rollout_throughput [--env metaworld/bin-picking-v3] [--episodes 100] [--max-steps 150] [--out FILE.json]
 
 Three measurements over the same episodes (same goals, same seeds, same policy):
 
 1. **plain loop**: one process, a fresh environment per episode, the policy
-   called step by step: what one would write first;
+   called step by step: what one would write first (Robosuite: one
+   environment built with robosuite's defaults, so a hard reset per episode);
 2. **labcore, 1 worker**: the same code path as 3 in one process (environments
    reused across goals), which separates the gain of reuse from that of parallelism;
 3. **labcore**: :func:`labcore.rollouts.run_jobs` with one worker per core and
@@ -30,7 +31,32 @@ from labcore.policies import sample_action, scripted_policy
 from labcore.rollouts import PolicySpec, collection_jobs, default_workers, run_jobs
 
 
+def plain_robosuite_loop(jobs, noise_std: float) -> int:
+    """Robosuite as its README would have it: one environment with the default hard reset, stepped in a loop."""
+    import robosuite
+
+    from labcore.envs import ROBOSUITE_CONTROL_FREQ, RobosuiteEnv
+
+    task = jobs[0].env.env_id.split("/", 1)[1]
+    env = robosuite.make(task, robots="Panda", has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+                         use_object_obs=True, reward_shaping=True, control_freq=ROBOSUITE_CONTROL_FREQ, horizon=jobs[0].env.max_episode_steps)
+    low, high = env.action_spec
+    steps = 0
+    for job in jobs:
+        policy = scripted_policy(job.env.env_id, noise_std)
+        rng = np.random.default_rng(job.seed)
+        obs = RobosuiteEnv._flat(env.reset())
+        for _ in range(job.env.max_episode_steps):
+            action = sample_action(policy, obs, rng, low, high, deterministic=job.deterministic).executed
+            obs = RobosuiteEnv._flat(env.step(action)[0])
+            steps += 1
+    return steps
+
+
 def plain_loop(jobs, noise_std: float) -> int:
+    """One process, a fresh environment per episode (Robosuite: one environment, hard resets; building one costs ~5 s)."""
+    if jobs[0].env.env_id.startswith("robosuite/"):
+        return plain_robosuite_loop(jobs, noise_std)
     steps = 0
     for job in jobs:
         env = make_env_from_spec(job.env)
@@ -55,7 +81,10 @@ def mj_step_ceiling(env_id: str, seconds: float = 2.0) -> tuple[float, int]:
     env = make_env_from_spec(EnvSpec(env_id))
     env.reset(seed=0)
     model, data = mujoco_handles(env)
-    frame_skip = int(getattr(env.unwrapped, "frame_skip", 1))
+    if env_id.startswith("robosuite/"):  # simulation steps per control step: 0.05 s / 0.002 s at 20 Hz
+        frame_skip = int(round(env.unwrapped._env.control_timestep / env.unwrapped._env.model_timestep))
+    else:
+        frame_skip = int(getattr(env.unwrapped, "frame_skip", 1))
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         for _ in range(1000):
@@ -64,10 +93,10 @@ def mj_step_ceiling(env_id: str, seconds: float = 2.0) -> tuple[float, int]:
     return n / (time.perf_counter() - start), frame_skip
 
 
-def measure(env_id: str, episodes: int, noise_std: float, workers: int) -> dict:
-    results = {"env_id": env_id, "episodes": episodes, "workers": workers, "noise_std": noise_std}
+def measure(env_id: str, episodes: int, noise_std: float, workers: int, max_episode_steps: int = 150) -> dict:
+    results = {"env_id": env_id, "episodes": episodes, "workers": workers, "noise_std": noise_std, "max_episode_steps": max_episode_steps}
     for mode, deterministic in (("collection", False), ("evaluation", True)):
-        jobs = collection_jobs(env_id, episodes, seed=0, deterministic=deterministic)
+        jobs = collection_jobs(env_id, episodes, seed=0, deterministic=deterministic, max_episode_steps=max_episode_steps)
         start = time.perf_counter()
         steps = plain_loop(jobs, noise_std)
         plain = steps / (time.perf_counter() - start)
@@ -101,13 +130,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--noise", type=float, default=0.3)
     parser.add_argument("--workers", type=int, default=default_workers())
+    parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    results = measure(args.env, args.episodes, args.noise, args.workers)
+    results = measure(args.env, args.episodes, args.noise, args.workers, args.max_steps)
     if args.out:
         from labcore.atomic import write_json_atomic
 
-        write_json_atomic(args.out, dict(results, command=f"python -m labcore.benchmarks.rollout_throughput --env {args.env} --episodes {args.episodes} --noise {args.noise} --workers {args.workers}"))
+        write_json_atomic(args.out, dict(results, command=f"python -m labcore.benchmarks.rollout_throughput --env {args.env} --episodes {args.episodes} --noise {args.noise} --workers {args.workers} --max-steps {args.max_steps}"))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,8 @@
-"""Visualisation: Rerun recordings of training curves (rollout scenes come with the visualisation issue).
+"""Visualisation; knows nothing of training.
 
-Knows nothing of training: a logger is a callback that receives ``(epoch, metrics)``.
+* :mod:`~labcore.viz.rerun_metrics` - training curves as Rerun series (a ``(epoch, metrics)`` callback).
+* :mod:`~labcore.viz.mujoco_geometry` - what MuJoCo draws (visual geoms, colours, body poses), as arrays.
+* :mod:`~labcore.viz.rerun_scene` - MuJoCo scenes, rollouts and per-step series in Rerun.
+* :mod:`~labcore.viz.meshcat_scene` - the same scenes animated in Meshcat, exported as offline HTML.
+* :mod:`~labcore.viz.notebook` - the viewers inline in JupyterLab (or a pointer to the file when headless).
 """

@@ -1,0 +1,77 @@
+"""Robosuite Lift, the second robot (notebook 05): the Meta-World pipelines at Lift's scales.
+
+    python -m labcore reproduce robosuite-dpo --profile lab --out FILE.json
+
+The seed report's Lift experiment started from a BC policy with 0% success,
+so it could not show a collapse. Here the reference is competent: BC from
+demonstrations of the scripted controller (:class:`labcore.policies.LiftScripted`,
+noise 0.1), then exactly the Meta-World pipeline of :mod:`labcore.reproduce`
+(seed-2 pairs from the reference's rollouts; DPO, DPOP in both placements,
+RLHF with RWR and with PPO on the learned reward), and the policy-label study
+of :mod:`labcore.ppl_study` (CPL, CPL+BC, PPL, PPL+BC, PPL-deterministic, DPO
+and BC on homogeneous and heterogeneous data; the noise levels for 50% and
+20% scripted success are in ``assets/results/noise_calibration_Lift.json``).
+No code is forked: this module only sets sizes.
+
+Episodes last 100 control steps (5 s at 20 Hz; the noise-free controller lifts
+the cube within about 40). Lift has one task, so evaluation "goals" are just
+seeds: episode ``s * 50 + g`` of the protocol places the cube and the arm's
+initial joint noise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from labcore.ppl_study import STUDY_METHODS, StudyScale, run_ppl_study
+from labcore.profiles import PROFILES
+from labcore.reproduce import ReproduceScale, reproduce_dpo
+
+LIFT_ID = "robosuite/Lift"
+LIFT_STEPS = 100
+"""Control steps per episode (5 s at 20 Hz)."""
+
+LIFT_LOG_STD = -2.0
+"""The BC policy's fixed log std on Lift (std 0.14). Meta-World's -1 (std 0.37) makes its stochastic rollouts
+about as noisy as the scripted controller at noise 0.3, which lifts the cube 14% of the time (see the
+calibration file): almost no successful rollouts, so no success-versus-failure pairs."""
+
+DPO_SCALES = {
+    "smoke": ReproduceScale(demos=30, bc_epochs=100, rollouts=20, pairs_per_rollout=5, epochs=2, eval_seeds=1, eval_goals=4,
+                            ppo_iterations=2, ppo_episodes=4, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+    "lab": ReproduceScale(demos=200, bc_epochs=150, rollouts=100, pairs_per_rollout=10, epochs=20, eval_seeds=1, eval_goals=50,
+                          ppo_iterations=8, ppo_episodes=16, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+    "paper": ReproduceScale(demos=400, bc_epochs=150, rollouts=400, pairs_per_rollout=10, epochs=20, eval_seeds=4, eval_goals=50,
+                            ppo_iterations=30, ppo_episodes=32, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+}
+"""DPO pipeline sizes. Robosuite steps about 20 times slower than Meta-World, so the paper profile has 400
+demonstrations and rollouts (Meta-World: 2,500 and 1,000) and PPO 30 rounds of 32 episodes (the seed's 60 x 64
+would take about 40 minutes alone); evaluation is 200 episodes per method. BC trains for 150 epochs, not
+Meta-World's 60: on Lift's 10-20 thousand steps, 60 epochs left BC at 10% success and 150 reached 98%
+(200 demonstrations, 50 evaluation episodes; measured while choosing these sizes)."""
+
+STUDY_SCALES = {
+    "smoke": StudyScale(tasks=(LIFT_ID,), episodes=8, pairs=40, bc_epochs=2, epochs=1, seeds=1, eval_seeds=1, eval_goals=3,
+                        max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+    "lab": StudyScale(tasks=(LIFT_ID,), episodes=80, pairs=600, bc_epochs=100, epochs=10, seeds=1, eval_seeds=1, eval_goals=30,
+                      methods=STUDY_METHODS[:7], max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+    "paper": StudyScale(tasks=(LIFT_ID,), episodes=200, pairs=1000, bc_epochs=100, epochs=10, seeds=3, eval_seeds=1, eval_goals=30,
+                        methods=STUDY_METHODS[:7], max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+}
+"""CPL/PPL study sizes on Lift (segments of 64 of the 100 steps; label-free BC start trained for 100 epochs)."""
+
+
+def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True,
+                            rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None, with_study: bool = True) -> dict:
+    """The DPO pipeline on Lift and (``with_study``) the CPL/PPL study; one result record."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
+    result = reproduce_dpo(LIFT_ID, profile, DPO_SCALES[profile], "robosuite-dpo", seed, workers, progress, rrd_dir, policy_dir)
+    if with_study:
+        if progress:
+            print("[study] CPL and PPL on homogeneous and heterogeneous Lift data", flush=True)
+        study = run_ppl_study(profile, seed, workers, progress, scale=STUDY_SCALES[profile], experiment="ppl-robosuite")
+        result["policy_label_study"] = study
+        result["timings_s"] = dict(result["timings_s"], **{f"study/{k}": v for k, v in study["timings_s"].items()})
+        result["total_s"] = float(sum(result["timings_s"].values()))
+    return result

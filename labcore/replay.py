@@ -1,0 +1,355 @@
+"""Recording rollouts, method comparisons and preference pairs for Rerun and Meshcat.
+
+This module joins the simulators to the viewers: it runs or re-runs episodes
+in this process (the viewers need ``MjData``), captures body poses, computes
+the per-step series students look at, and hands them to
+:mod:`labcore.viz.rerun_scene` / :mod:`labcore.viz.meshcat_scene`.
+
+* :func:`record_rollouts` - ``python -m labcore record``: rollouts of a
+  scripted expert or a checkpoint, one scene per episode, optional Meshcat page.
+* :func:`record_comparison` - several policies on the same goal configuration,
+  side by side (e.g. BC, DPO, DPOP).
+* :func:`record_pair` - the two segments of a preference pair side by side,
+  aligned by step, with per-step reward and log-probabilities under the current
+  policy and the reference, and the label.
+
+Stored episodes are replayed, not re-rolled: :func:`resimulate` resets the
+environment exactly as the episode's job did and feeds back its executed
+actions, then checks that every observation matches the stored one (MuJoCo is
+deterministic), so a replay can never silently show a different episode.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from labcore.atomic import write_text_atomic
+from labcore.envs import EnvSpec, make_env_from_spec, mujoco_handles, set_goal, visual_geom_groups
+from labcore.rollouts import Episode, EpisodeJob, PolicySpec, episode_seed, run_episode
+from labcore.viz.mujoco_geometry import BodyTrajectory, PoseRecorder, safe_name
+
+REPLAY_TOLERANCE = 1e-6
+"""Largest observation difference accepted between a stored episode and its re-simulation."""
+
+
+class ReplayMismatchError(RuntimeError):
+    """A stored episode did not re-simulate to the same observations."""
+
+
+@dataclass
+class RecordedRollout:
+    """An episode with the body poses of every step (``T + 1`` captures: reset, then each step)."""
+
+    episode: Episode
+    trajectory: BodyTrajectory
+
+
+def rollout_with_poses(env, policy, job: EpisodeJob) -> RecordedRollout:
+    """Run ``job`` with ``policy`` in ``env`` and capture the body poses after the reset and each step."""
+    _, data = mujoco_handles(env)
+    recorder = PoseRecorder()
+    episode = run_episode(env, policy, job, on_step=lambda t: recorder.capture(data, t))
+    return RecordedRollout(episode, recorder.trajectory())
+
+
+def resimulate(episode: Episode, env=None) -> BodyTrajectory:
+    """Body poses of a stored episode, by resetting as its job did and replaying its executed actions."""
+    spec = episode.job.env
+    env = env if env is not None else make_env_from_spec(spec)
+    set_goal(env, spec)
+    _, data = mujoco_handles(env)
+    recorder = PoseRecorder()
+    obs, _ = env.reset(seed=episode.job.seed)
+    recorder.capture(data, 0)
+    worst = float(np.max(np.abs(np.asarray(obs) - episode.observations[0])))
+    for t, action in enumerate(episode.actions, start=1):
+        obs, *_ = env.step(action.astype(env.action_space.dtype))
+        recorder.capture(data, t)
+        worst = max(worst, float(np.max(np.abs(np.asarray(obs) - episode.observations[t]))))
+    if worst > REPLAY_TOLERANCE:
+        raise ReplayMismatchError(f"re-simulating episode {episode.episode_id} of {spec.env_id} gave observations up to {worst:.3g} away "
+                                  f"from the stored ones (tolerance {REPLAY_TOLERANCE}); the dataset was made with another simulator version or goal.")
+    return recorder.trajectory()
+
+
+def log_prob_series(episode: Episode, policy, at: str = "sampled") -> np.ndarray:
+    """Per-step ``log pi(a_t | s_t)`` of a Gaussian MLP policy on an episode, ``[T]``.
+
+    ``at="sampled"``: at the behaviour policy's samples (what the trainers score);
+    ``"executed"``: at the clipped actions the simulator received (for
+    deterministic rollouts, whose samples are the policy's own mean).
+    """
+    import torch
+
+    actions = episode.sampled_actions if at == "sampled" else episode.actions
+    with torch.no_grad():
+        obs = torch.as_tensor(episode.observations[:-1], dtype=torch.float32)
+        return policy.log_prob(obs, torch.as_tensor(actions, dtype=torch.float32)).numpy().astype(np.float64)
+
+
+def episode_series(episode: Episode, log_probs: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The per-step series of an episode: executed action, reward, success, behaviour log-prob, and any extra log-probs."""
+    series = {"action": episode.actions, "reward": episode.rewards, "success": episode.success.astype(np.float64),
+              "abs_action_mean": np.abs(episode.action_mean).mean(axis=1)}
+    if np.all(np.isfinite(episode.log_prob)):  # a deterministic policy's density is a Dirac (+inf): nothing to plot
+        series["log_prob_behaviour"] = episode.log_prob
+    for name, values in (log_probs or {}).items():
+        series[f"log_prob/{safe_name(name, 'policy')}"] = np.asarray(values)  # entity paths take no spaces or brackets
+    return series
+
+
+def log_rollout(recording, model, scene: str, series_prefix: str, rollout: RecordedRollout,
+                log_probs: Mapping[str, np.ndarray] | None = None, window: tuple[int, int] | None = None) -> None:
+    """Scene, poses and per-step series of one rollout.
+
+    ``window = (start, length)`` keeps only those steps and renumbers them from 0,
+    so that two segments line up on the ``step`` timeline.
+    """
+    from labcore.viz import rerun_scene as rs
+
+    episode, traj = rollout.episode, rollout.trajectory
+    rs.log_model(recording, model, scene, visual_geom_groups(episode.job.env.env_id))
+    series = episode_series(episode, log_probs)
+    # series value t belongs to the state after step t (capture t+1)
+    if window is None:
+        rs.log_trajectory(recording, model, scene, traj)
+        rs.log_step_series(recording, series_prefix, traj.step[1:], series, traj.time[1:])
+        return
+    start, length = window
+    if start < 0 or length < 1 or start + length > len(episode):
+        raise ValueError(f"window {window} does not fit an episode of {len(episode)} steps.")
+    keep = slice(start, start + length + 1)  # the state before the first step of the window, then one per step
+    segment = BodyTrajectory(traj.step[keep] - start, traj.time[keep], traj.xpos[keep], traj.xquat[keep])
+    rs.log_trajectory(recording, model, scene, segment)
+    cut = {name: np.asarray(v)[start:start + length] for name, v in series.items()}
+    rs.log_step_series(recording, series_prefix, np.arange(1, length + 1), cut, segment.time[1:])
+
+
+def _checked_policy(policy):
+    if isinstance(policy, (str, os.PathLike)):
+        from labcore.models import load_policy
+
+        return load_policy(policy)
+    return policy
+
+
+def record_comparison(env_id: str, policies: Mapping[str, object], rrd_path: str | os.PathLike, goal: int = 0,
+                      benchmark_seed: int = 0, max_episode_steps: int = 150, progress: bool = True) -> dict[str, RecordedRollout]:
+    """Every policy (name -> checkpoint path or ``GaussianMLPPolicy``) on one goal configuration, deterministic, side by side.
+
+    Scene ``k`` of the recording is ``safe_name(name)`` (``"RLHF + PPO"`` -> ``RLHF___PPO``), its series ``series/<that>``.
+    """
+    from labcore.viz import rerun_scene as rs
+
+    if not policies:
+        raise ValueError("record_comparison needs at least one policy.")
+    spec = EnvSpec(env_id, goal=goal, benchmark_seed=benchmark_seed, max_episode_steps=max_episode_steps)
+    env = make_env_from_spec(spec)
+    model, _ = mujoco_handles(env)
+    job = EpisodeJob(spec, seed=benchmark_seed * 50 + goal, deterministic=True)  # the evaluation protocol's episode
+    names = list(policies)
+    keys = {name: safe_name(name, f"policy{i}") for i, name in enumerate(names)}  # entity paths take no spaces
+    blueprint = rs.side_by_side_blueprint([keys[n] for n in names], [f"series/{keys[n]}" for n in names], names=names)
+    out = {}
+    with rs.recording_file(rrd_path, f"compare-{env_id.split('/')[-1]}-goal{goal}", blueprint=blueprint) as recording:
+        for name in names:
+            policy = _checked_policy(policies[name])
+            rollout = rollout_with_poses(env, policy, job)
+            logp = {"own_at_executed": log_prob_series(rollout.episode, policy, at="executed")} if hasattr(policy, "log_prob") else {}
+            log_rollout(recording, model, keys[name], f"series/{keys[name]}", rollout, logp)
+            out[name] = rollout
+            if progress:
+                print(f"  {name:>14}: success {rollout.episode.succeeded}, return {rollout.episode.rewards.sum():7.1f}, "
+                      f"mean |action mean| {np.abs(rollout.episode.action_mean).mean():.2f}", flush=True)
+    return out
+
+
+def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int], window_l: tuple[int, int],
+                policies: Mapping[str, object], rrd_path: str | os.PathLike, label: float = 1.0) -> dict[str, RecordedRollout]:
+    """A preference pair's two segments side by side, aligned by step.
+
+    ``policies`` (name -> policy or checkpoint), e.g. ``{"current": dpo, "reference": bc}``:
+    each gives a ``log_prob/<name>`` series at the behaviour samples. ``label``
+    is the probability that the first segment is preferred (1, 0.5 or 0).
+    """
+    import rerun as rr
+
+    from labcore.viz import rerun_scene as rs
+
+    if episode_w.job.env.env_id != episode_l.job.env.env_id:
+        raise ValueError("the two segments of a pair come from different environments.")
+    env = make_env_from_spec(episode_w.job.env)
+    model, _ = mujoco_handles(env)
+    loaded = {name: _checked_policy(p) for name, p in policies.items()}
+    sides = {"preferred": (episode_w, window_w), "rejected": (episode_l, window_l)}
+    blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides))
+    out = {}
+    with rs.recording_file(rrd_path, "preference-pair", blueprint=blueprint) as recording:
+        lines = [f"label: P(preferred segment first) = {label:g}"]
+        for side, (episode, window) in sides.items():
+            rollout = RecordedRollout(episode, resimulate(episode, env))
+            logp = {name: log_prob_series(episode, p) for name, p in loaded.items()}
+            log_rollout(recording, model, f"pair/{side}", f"series/{side}", rollout, logp, window)
+            start, length = window
+            lines.append(f"{side}: episode {episode.episode_id}, steps {start}..{start + length - 1}, "
+                         f"return {episode.rewards[start:start + length].sum():.1f}, success in episode {episode.succeeded}")
+            out[side] = rollout
+        recording.log("pair/label", rr.TextDocument("\n".join(lines)), static=True)
+    return out
+
+
+def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: str | os.PathLike, html_path: str | os.PathLike | None = None,
+                    seed: int = 0, deterministic: bool | None = None, max_episode_steps: int = 150, progress: bool = True) -> list[RecordedRollout]:
+    """Rollouts of ``policy`` on goals ``0..episodes-1`` of benchmark seed ``seed``: one scene per episode in ``rrd_path``,
+    and with ``html_path`` one Meshcat page that animates them back to back.
+
+    Deterministic by default for checkpoints without added noise (the evaluation
+    protocol); scripted experts and noisy policies sample with the episode seed.
+    """
+    from tqdm.auto import tqdm
+
+    from labcore.viz import rerun_scene as rs
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1; got {episodes}.")
+    if deterministic is None:
+        deterministic = policy.kind == "checkpoint" and policy.noise_std is None
+    behaviour = policy.build(env_id)
+    scenes = [f"episode_{i}" for i in range(episodes)]
+    import rerun.blueprint as rrb
+
+    blueprint = rrb.Blueprint(rrb.Tabs(*[rrb.Vertical(rrb.Spatial3DView(origin=s, name=s), rrb.TimeSeriesView(origin=f"series/{s}"), row_shares=[3, 2])
+                                         for s in scenes]), collapse_panels=True)
+    out, env, model = [], None, None
+    with rs.recording_file(rrd_path, f"record-{env_id.split('/')[-1]}", blueprint=blueprint) as recording:
+        for i in tqdm(range(episodes), desc=f"recording {env_id}", disable=not progress):
+            spec = EnvSpec(env_id, goal=i % 50, benchmark_seed=seed + i // 50, max_episode_steps=max_episode_steps)
+            if env is None:
+                env = make_env_from_spec(spec)
+                model, _ = mujoco_handles(env)
+            set_goal(env, spec)
+            rollout = rollout_with_poses(env, behaviour, EpisodeJob(spec, seed=episode_seed(seed, i), deterministic=deterministic))
+            logp = {"own_at_executed": log_prob_series(rollout.episode, behaviour, at="executed")} if hasattr(behaviour, "log_prob") else {}
+            log_rollout(recording, model, scenes[i], f"series/{scenes[i]}", rollout, logp)
+            out.append(rollout)
+    if html_path is not None:
+        from labcore.viz.meshcat_scene import rollout_html
+
+        write_text_atomic(html_path, rollout_html(model, concatenate([r.trajectory for r in out]), groups=visual_geom_groups(env_id)))
+    return out
+
+
+def concatenate(trajectories: Sequence[BodyTrajectory]) -> BodyTrajectory:
+    """Trajectories back to back, steps and times continued."""
+    steps, times, offset_step, offset_time = [], [], 0, 0.0
+    for traj in trajectories:
+        steps.append(traj.step - traj.step[0] + offset_step)
+        times.append(traj.time - traj.time[0] + offset_time)
+        offset_step, offset_time = int(steps[-1][-1]) + 1, float(times[-1][-1]) + (float(np.diff(traj.time).mean()) if len(traj) > 1 else 0.05)
+    return BodyTrajectory(np.concatenate(steps), np.concatenate(times),
+                          np.concatenate([t.xpos for t in trajectories]), np.concatenate([t.xquat for t in trajectories]))
+
+
+def logging_overhead(env_id: str = "metaworld/bin-picking-v3", steps: int = 150, repeats: int = 5, seed: int = 0, out_dir: str | os.PathLike | None = None) -> dict:
+    """Seconds for one scripted episode without logging, with pose capture, and with capture + Rerun file logging (medians)."""
+    import tempfile
+
+    from labcore.policies import scripted_policy
+    from labcore.viz import rerun_scene as rs
+
+    spec = EnvSpec(env_id, goal=0, benchmark_seed=0, max_episode_steps=steps)
+    env = make_env_from_spec(spec)
+    model, _ = mujoco_handles(env)
+    policy = scripted_policy(env_id, 0.1)
+    job = EpisodeJob(spec, seed=seed)
+    timings: dict[str, list[float]] = {"plain": [], "capture": [], "capture_and_rerun": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(out_dir or tmp)
+        run_episode(env, policy, job)  # warm caches once, uncounted
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            run_episode(env, policy, job)
+            t1 = time.perf_counter()
+            rollout_with_poses(env, policy, job)
+            t2 = time.perf_counter()
+            with rs.recording_file(folder / f"overhead_{r}.rrd", f"overhead-{r}") as recording:
+                rollout = rollout_with_poses(env, policy, job)
+                log_rollout(recording, model, "scene", "series", rollout)
+            t3 = time.perf_counter()
+            timings["plain"].append(t1 - t0)
+            timings["capture"].append(t2 - t1)
+            timings["capture_and_rerun"].append(t3 - t2)
+    medians = {k: float(np.median(v)) for k, v in timings.items()}
+    return {"env_id": env_id, "steps": steps, "repeats": repeats, "times_s": timings, "median_s": medians,
+            "ratio_capture": medians["capture"] / medians["plain"], "ratio_capture_and_rerun": medians["capture_and_rerun"] / medians["plain"]}
+
+
+#: Free cameras for still frames, per simulator: (lookat, distance, azimuth, elevation), or a named model camera.
+STILL_CAMERAS: dict[str, tuple | str] = {
+    "metaworld": ((0.0, 0.7, 0.1), 1.15, 140.0, -28.0),
+    "dmc": "fixed",
+    "robosuite": ((-0.15, 0.0, 0.95), 1.25, 150.0, -20.0),
+}
+
+
+def still_frames(episode: Episode, steps: Sequence[int], width: int = 400, height: int = 300, camera: tuple | str | None = None) -> list[np.ndarray]:
+    """Offscreen RGB images ``[height, width, 3]`` of a stored episode at the given steps (0 = after reset).
+
+    Re-simulates the episode (checked like :func:`resimulate`) and renders with
+    MuJoCo's offscreen renderer (``MUJOCO_GL=egl`` headless); shadows and
+    multisampling are switched off, which on a CPU renderer makes a frame about
+    30 times cheaper.
+    """
+    import mujoco
+
+    wanted = sorted(set(int(s) for s in steps))
+    if not wanted or wanted[0] < 0 or wanted[-1] > len(episode):
+        raise ValueError(f"steps must lie in 0..{len(episode)}; got {list(steps)}.")
+    env = make_env_from_spec(episode.job.env)
+    model, data = mujoco_handles(env)
+    model.vis.quality.shadowsize = 0
+    model.vis.quality.offsamples = 0
+    camera = camera if camera is not None else STILL_CAMERAS[episode.job.env.env_id.split("/")[0]]
+    if isinstance(camera, str):
+        view = camera
+    else:
+        view = mujoco.MjvCamera()
+        view.lookat[:], view.distance, view.azimuth, view.elevation = camera
+    frames: dict[int, np.ndarray] = {}
+    option = mujoco.MjvOption()
+    groups = visual_geom_groups(episode.job.env.env_id)
+    option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
+    with mujoco.Renderer(model, height, width) as renderer:
+        def grab(t: int) -> None:
+            if t in wanted:
+                renderer.update_scene(data, camera=view, scene_option=option)
+                frames[t] = renderer.render().copy()
+
+        obs, _ = env.reset(seed=episode.job.seed)
+        grab(0)
+        for t, action in enumerate(episode.actions[:wanted[-1]], start=1):
+            obs, *_ = env.step(action.astype(env.action_space.dtype))
+            if np.max(np.abs(np.asarray(obs) - episode.observations[t])) > REPLAY_TOLERANCE:
+                raise ReplayMismatchError(f"episode {episode.episode_id} does not re-simulate at step {t}.")
+            grab(t)
+    return [frames[t] for t in wanted]
+
+
+def first_successful_goal(env_id: str, policy, goals: Sequence[int] = range(10), benchmark_seed: int = 0, max_episode_steps: int = 150) -> int | None:
+    """The first goal configuration on which ``policy`` (deterministic) succeeds, or ``None``."""
+    policy = _checked_policy(policy)
+    env = None
+    for goal in goals:
+        spec = EnvSpec(env_id, goal=goal, benchmark_seed=benchmark_seed, max_episode_steps=max_episode_steps)
+        if env is None:
+            env = make_env_from_spec(spec)
+        set_goal(env, spec)
+        if run_episode(env, policy, EpisodeJob(spec, seed=benchmark_seed * 50 + goal, deterministic=True)).succeeded:
+            return int(goal)
+    return None

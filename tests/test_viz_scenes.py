@@ -1,0 +1,259 @@
+"""MuJoCo scenes in Rerun and Meshcat, checked against MuJoCo's own renderer and simulator."""
+
+import base64
+import re
+
+import mujoco
+import numpy as np
+import pytest
+
+from labcore.envs import EnvSpec, make_env, make_env_from_spec, mujoco_handles, visual_geom_groups
+from labcore.replay import (ReplayMismatchError, log_rollout, record_comparison, record_pair, record_rollouts, resimulate,
+                            rollout_with_poses)
+from labcore.rollouts import EpisodeJob, PolicySpec
+from labcore.viz import rerun_scene as rs
+from labcore.viz.meshcat_scene import Y_TO_Z, external_references, rollout_html
+from labcore.viz.mujoco_geometry import body_names, geom_colour, quat_wxyz_to_xyzw, visual_geoms
+
+ENVS = ["metaworld/bin-picking-v3", "metaworld/peg-insert-side-v3", "dmc/point_mass-easy", "robosuite/Lift"]
+
+
+def renderer_geoms(model, data, groups=(0, 1, 2)):
+    """(geom id -> rgba) of the geoms MuJoCo's renderer puts in a scene (default options, geom ``groups`` shown)."""
+    scene = mujoco.MjvScene(model, maxgeom=10_000)
+    option = mujoco.MjvOption()
+    option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
+    mujoco.mjv_updateScene(model, data, option, mujoco.MjvPerturb(), mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
+    return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == mujoco.mjtObj.mjOBJ_GEOM}
+
+
+def test_colours_and_visibility_follow_the_renderer_on_a_hand_made_model():
+    xml = """<mujoco><asset><material name="red" rgba="1 0 0 1"/></asset><worldbody>
+      <geom name="material_only" type="box" size=".1 .1 .1" material="red"/>
+      <geom name="rgba_beats_material" type="box" size=".1 .1 .1" material="red" rgba="0 1 0 1" pos="1 0 0"/>
+      <geom name="transparent" type="sphere" size=".1" rgba="0 0 1 0" pos="2 0 0"/>
+      <geom name="hidden_group" type="sphere" size=".1" group="3" pos="3 0 0"/>
+      <geom name="capsule" type="capsule" fromto="0 0 0 0 0 1" size=".05"/>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    reference = renderer_geoms(model, data)
+    assert [g.name for g in visual_geoms(model)] == ["material_only", "rgba_beats_material", "capsule"]
+    assert sorted(reference) == [g.geom_id for g in visual_geoms(model)]
+    for gid, rgba in reference.items():
+        np.testing.assert_allclose(geom_colour(model, gid), rgba, atol=1e-6)
+    np.testing.assert_allclose(geom_colour(model, 1), [0, 1, 0, 1])  # not the material's red
+    assert [g.name for g in visual_geoms(model, groups=(3,))] == ["hidden_group"]  # a viewer showing group 3 only
+    assert visual_geom_groups("robosuite/Lift") == (1, 2) and visual_geom_groups("metaworld/bin-picking-v3") == (0, 1, 2)
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_visual_geoms_are_the_renderers(env_id):
+    env = make_env(env_id)
+    env.reset(seed=0)
+    model, data = mujoco_handles(env)
+    groups = visual_geom_groups(env_id)
+    reference = renderer_geoms(model, data, groups)
+    geoms = visual_geoms(model, groups)
+    assert sorted(g.geom_id for g in geoms) == sorted(reference)
+    for g in geoms:
+        np.testing.assert_allclose(g.rgba, reference[g.geom_id], atol=1e-6)
+        if g.kind == "mesh":
+            assert g.vertices.shape[1] == 3 and g.faces.max() < len(g.vertices)
+            np.testing.assert_allclose(np.linalg.norm(g.normals, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_recorded_scene_poses_and_series_match_the_simulator(env_id, tmp_path):
+    path = tmp_path / "rollout.rrd"
+    steps = 12
+    (rollout,) = record_rollouts(env_id, PolicySpec("scripted", 0.3), 1, path, max_episode_steps=steps, progress=False)
+    env = make_env_from_spec(rollout.episode.job.env)
+    model, data = mujoco_handles(env)
+    # one shape entity per visual geom of the model
+    names = body_names(model)
+    expected = sorted(f"/episode_0/bodies/{names[g.body_id]}/{g.name}" for g in visual_geoms(model, visual_geom_groups(env_id)))
+    assert rs.geometry_entities(path, "episode_0") == expected
+    # body poses equal MjData at sampled steps of an independent run of the same job
+    fresh = {}
+    env.reset(seed=rollout.episode.job.seed)
+    fresh[0] = (data.xpos.copy(), data.xquat.copy())
+    for t, action in enumerate(rollout.episode.actions, start=1):
+        env.step(action.astype(env.action_space.dtype))
+        fresh[t] = (data.xpos.copy(), data.xquat.copy())
+    for body in sorted({1, model.nbody // 2, model.nbody - 1}):
+        columns = rs.read_columns(path, f"episode_0/bodies/{names[body]}")
+        assert columns["step"] == list(range(steps + 1))
+        for t in (0, 5, steps):
+            np.testing.assert_allclose(np.array(columns["Transform3D:translation"][t]).ravel(), fresh[t][0][body], atol=1e-6)
+            np.testing.assert_allclose(np.array(columns["Transform3D:quaternion"][t]).ravel(), quat_wxyz_to_xyzw(fresh[t][1][body]), atol=1e-6)
+    # scalar series: one value per step, the episode's own numbers
+    reward = rs.read_columns(path, "series/episode_0/reward")
+    assert reward["step"] == list(range(1, steps + 1))
+    np.testing.assert_allclose([v[0] for v in reward["Scalars:scalars"]], rollout.episode.rewards)
+    for j in range(rollout.episode.actions.shape[1]):
+        assert len(rs.read_columns(path, f"series/episode_0/action/{j}")["step"]) == steps
+    logp = rs.read_columns(path, "series/episode_0/log_prob_behaviour")
+    np.testing.assert_allclose([v[0] for v in logp["Scalars:scalars"]], rollout.episode.log_prob)
+    sim_time = rs.read_columns(path, "episode_0/ee", timeline="sim_time")["sim_time"]
+    assert np.all(np.diff(sim_time) > 0)
+
+
+def test_shapes_are_converted_to_rerun_conventions(tmp_path):
+    xml = """<mujoco><worldbody><body name="b" pos="0 0 1">
+      <geom name="cap" type="capsule" size=".05 .2"/><geom name="cyl" type="cylinder" size=".1 .3"/>
+      <geom name="ell" type="ellipsoid" size=".1 .2 .3"/><geom name="floor" type="plane" size="2 3 .1"/>
+    </body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    path = tmp_path / "shapes.rrd"
+    with rs.recording_file(path, "shapes") as rec:
+        rs.log_model(rec, model, "s")
+    entities = rs.read_entities(path)
+    from rerun.chunk import RrdReader
+
+    values = {}
+    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if ":" in name:
+                values[(chunk.entity_path, name)] = batch.column(name).to_pylist()[0]
+    assert values[("/s/bodies/b/cap", "Capsules3D:lengths")] == pytest.approx([0.4])  # MuJoCo's half-length 0.2
+    assert np.array(values[("/s/bodies/b/cap", "Capsules3D:translations")]).ravel() == pytest.approx([0, 0, -0.2])  # centred
+    assert values[("/s/bodies/b/cyl", "Cylinders3D:lengths")] == pytest.approx([0.6])
+    assert np.array(values[("/s/bodies/b/ell", "Ellipsoids3D:half_sizes")]).ravel() == pytest.approx([0.1, 0.2, 0.3])
+    assert np.abs(np.array(values[("/s/bodies/b/floor", "Mesh3D:vertex_positions")])).max(axis=0) == pytest.approx([2, 3, 0])
+    assert "Mesh3D:vertex_positions" in entities["/s/bodies/b/floor"]
+    # Meshcat's cylinders run along Y: the fix-up turns Y into Z
+    np.testing.assert_allclose(Y_TO_Z[:3, :3] @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+
+
+def meshcat_commands(html):
+    import umsgpack
+
+    blobs = re.findall(r'fetch\("data:application/octet-binary;base64,([^"]+)"\)', html)
+    return [umsgpack.unpackb(base64.b64decode(b)) for b in blobs]
+
+
+@pytest.mark.parametrize("env_id", ["metaworld/bin-picking-v3", "dmc/point_mass-easy"])
+def test_meshcat_page_holds_the_scene_and_is_offline(env_id):
+    env = make_env(env_id, max_episode_steps=5)
+    job = EpisodeJob(EnvSpec(env_id, max_episode_steps=5), seed=3)
+    from labcore.policies import scripted_policy
+
+    rollout = rollout_with_poses(env, scripted_policy(env_id, 0.1), job)
+    model, _ = mujoco_handles(env)
+    html = rollout_html(model, rollout.trajectory)
+    assert external_references(html) == []
+    assert external_references('<script src="https://cdn.example.org/x.js"></script>')  # the check itself can fail
+    commands = meshcat_commands(html)
+    names = body_names(model)
+    objects = {c["path"] for c in commands if c["type"] == "set_object"}
+    for g in visual_geoms(model):
+        assert f"/meshcat/scene/bodies/{names[g.body_id]}/{g.name}/shape" in objects
+    animations = [c for c in commands if c["type"] == "set_animation"]
+    assert len(animations) == 1
+    assert len(animations[0]["animations"]) == model.nbody  # one track per body
+    n_frames = {len(clip["clip"]["tracks"][0]["keys"]) for clip in animations[0]["animations"]}
+    assert n_frames == {len(rollout.trajectory)}
+
+
+def test_preference_pair_segments_are_aligned_and_labelled(tmp_path):
+    import torch
+
+    from labcore.models import GaussianMLPPolicy
+    from labcore.policies import scripted_policy
+
+    env_id = "metaworld/bin-picking-v3"
+    env = make_env(env_id, max_episode_steps=30)
+    policy = scripted_policy(env_id, 0.3)
+    episodes = []
+    for i, goal in enumerate((1, 2)):
+        spec = EnvSpec(env_id, goal=goal, benchmark_seed=1000, max_episode_steps=30)
+        episode = rollout_with_poses(make_env_from_spec(spec), policy, EpisodeJob(spec, seed=10 + i)).episode
+        episode.episode_id = i
+        episodes.append(episode)
+    torch.manual_seed(0)
+    current, reference = GaussianMLPPolicy(), GaussianMLPPolicy()
+    path = tmp_path / "pair.rrd"
+    record_pair(episodes[0], episodes[1], (5, 16), (10, 16), {"current": current, "reference": reference}, path, label=1.0)
+    for side, (episode, start) in {"preferred": (episodes[0], 5), "rejected": (episodes[1], 10)}.items():
+        assert len(rs.geometry_entities(path, f"pair/{side}")) == len(visual_geoms(mujoco_handles(env)[0]))
+        reward = rs.read_columns(path, f"series/{side}/reward")
+        assert reward["step"] == list(range(1, 17))  # both segments renumbered from their start
+        np.testing.assert_allclose([v[0] for v in reward["Scalars:scalars"]], episode.rewards[start:start + 16])
+        logp = rs.read_columns(path, f"series/{side}/log_prob/current")["Scalars:scalars"]
+        with torch.no_grad():
+            expected = current.log_prob(torch.as_tensor(episode.observations[start:start + 16], dtype=torch.float32),
+                                        torch.as_tensor(episode.sampled_actions[start:start + 16], dtype=torch.float32)).numpy()
+        np.testing.assert_allclose([v[0] for v in logp], expected, rtol=1e-5)
+        assert len(rs.read_columns(path, f"series/{side}/log_prob/reference")["step"]) == 16
+        hand = rs.read_columns(path, f"pair/{side}/bodies/hand")
+        assert hand["step"] == list(range(0, 17))
+    assert "/pair/label" in rs.read_entities(path)
+    with pytest.raises(ValueError, match="does not fit"):
+        record_pair(episodes[0], episodes[1], (20, 16), (0, 5), {}, tmp_path / "bad.rrd")
+    assert not (tmp_path / "bad.rrd").exists() and not list(tmp_path.glob(".bad.rrd*"))  # nothing half-written
+
+
+def test_resimulation_refuses_an_episode_it_cannot_reproduce():
+    env_id = "dmc/point_mass-easy"
+    spec = EnvSpec(env_id, goal=0, max_episode_steps=20)
+    from labcore.policies import scripted_policy
+
+    rollout = rollout_with_poses(make_env_from_spec(spec), scripted_policy(env_id, 0.2), EpisodeJob(spec, seed=4))
+    again = resimulate(rollout.episode)
+    np.testing.assert_allclose(again.xpos, rollout.trajectory.xpos, atol=1e-9)
+    rollout.episode.actions[3] += 0.5  # a dataset whose actions do not produce its observations
+    with pytest.raises(ReplayMismatchError, match="re-simulating"):
+        resimulate(rollout.episode)
+
+
+def test_method_comparison_side_by_side(tmp_path):
+    import torch
+
+    from labcore.models import GaussianMLPPolicy, save_policy
+
+    torch.manual_seed(0)
+    a = save_policy(GaussianMLPPolicy(), tmp_path / "a.pt")
+    path = tmp_path / "compare.rrd"
+    out = record_comparison("metaworld/bin-picking-v3", {"bc": a, "dpo": GaussianMLPPolicy()}, path, goal=3, max_episode_steps=8, progress=False)
+    assert set(out) == {"bc", "dpo"}
+    assert out["bc"].episode.job.env.goal == out["dpo"].episode.job.env.goal == 3
+    for name in out:
+        assert rs.geometry_entities(path, name)
+        assert len(rs.read_columns(path, f"series/{name}/log_prob/own_at_executed")["step"]) == 8
+
+
+def test_record_command(tmp_path, capsys):
+    from labcore.__main__ import main
+
+    rrd, html = tmp_path / "pm.rrd", tmp_path / "pm.html"
+    assert main(["record", "--env", "dmc/point_mass-easy", "--policy", "scripted", "--episodes", "2", "--rrd", str(rrd),
+                 "--html", str(html), "--max-steps", "10"]) == 0
+    assert rs.geometry_entities(rrd, "episode_1") and external_references(html.read_text()) == []
+    assert main(["record", "--env", "metaworld/no-such-task", "--policy", "scripted", "--rrd", str(tmp_path / "x.rrd")]) == 2
+    assert "no-such-task" in capsys.readouterr().err
+    assert main(["record", "--env", "dmc/point_mass-easy", "--policy", str(tmp_path / "missing.pt"), "--rrd", str(tmp_path / "x.rrd")]) == 2
+
+
+def test_logging_overhead_benchmark_runs(tmp_path):
+    from labcore.replay import logging_overhead
+
+    result = logging_overhead("dmc/point_mass-easy", steps=5, repeats=2, out_dir=tmp_path)
+    assert set(result["median_s"]) == {"plain", "capture", "capture_and_rerun"}
+    assert result["ratio_capture_and_rerun"] > 0 and len(result["times_s"]["plain"]) == 2
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["overhead_0.rrd", "overhead_1.rrd"]
+
+
+def test_still_frames_are_images_of_the_episode():
+    from labcore.policies import scripted_policy
+    from labcore.replay import still_frames
+
+    spec = EnvSpec("dmc/point_mass-easy", max_episode_steps=6)
+    episode = rollout_with_poses(make_env_from_spec(spec), scripted_policy(spec.env_id, 0.1), EpisodeJob(spec, seed=2)).episode
+    frames = still_frames(episode, [0, 6], width=64, height=48)
+    assert [f.shape for f in frames] == [(48, 64, 3)] * 2 and frames[0].dtype == np.uint8
+    assert np.abs(frames[0].astype(int) - frames[1].astype(int)).max() > 0  # the mass moved
+    with pytest.raises(ValueError, match="steps must lie"):
+        still_frames(episode, [7])
