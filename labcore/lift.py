@@ -39,7 +39,7 @@ calibration file): almost no successful rollouts, so no success-versus-failure p
 DPO_SCALES = {
     "smoke": ReproduceScale(demos=30, bc_epochs=100, rollouts=20, pairs_per_rollout=5, epochs=2, eval_seeds=1, eval_goals=4,
                             ppo_iterations=2, ppo_episodes=4, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
-    "lab": ReproduceScale(demos=200, bc_epochs=150, rollouts=100, pairs_per_rollout=10, epochs=20, eval_seeds=1, eval_goals=50,
+    "lab": ReproduceScale(demos=200, bc_epochs=150, rollouts=200, pairs_per_rollout=10, epochs=20, eval_seeds=1, eval_goals=50,
                           ppo_iterations=8, ppo_episodes=16, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
     "paper": ReproduceScale(demos=400, bc_epochs=150, rollouts=400, pairs_per_rollout=10, epochs=20, eval_seeds=4, eval_goals=50,
                             ppo_iterations=30, ppo_episodes=32, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),

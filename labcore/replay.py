@@ -114,6 +114,8 @@ def log_rollout(recording, model, scene: str, series_prefix: str, rollout: Recor
     from labcore.viz import rerun_scene as rs
 
     episode, traj = rollout.episode, rollout.trajectory
+    if window is not None and (window[0] < 0 or window[1] < 1 or window[0] + window[1] > len(episode)):
+        raise ValueError(f"window {window} does not fit an episode of {len(episode)} steps.")
     rs.log_model(recording, model, scene, visual_geom_groups(episode.job.env.env_id))
     series = episode_series(episode, log_probs)
     # series value t belongs to the state after step t (capture t+1)
@@ -122,8 +124,6 @@ def log_rollout(recording, model, scene: str, series_prefix: str, rollout: Recor
         rs.log_step_series(recording, series_prefix, traj.step[1:], series, traj.time[1:])
         return
     start, length = window
-    if start < 0 or length < 1 or start + length > len(episode):
-        raise ValueError(f"window {window} does not fit an episode of {len(episode)} steps.")
     keep = slice(start, start + length + 1)  # the state before the first step of the window, then one per step
     segment = BodyTrajectory(traj.step[keep] - start, traj.time[keep], traj.xpos[keep], traj.xquat[keep])
     rs.log_trajectory(recording, model, scene, segment)

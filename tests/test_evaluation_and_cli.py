@@ -48,3 +48,10 @@ def test_cli_collect_train_evaluate(tmp_path, capsys):
     assert {"success_rate", "ci95", "episodes", "mean_return"} <= set(result) and result["episodes"] == 2
     assert main(["evaluate", "--env", "metaworld/nope-v3", "--policy", "scripted", "--seeds", "1", "--out", str(out)]) == 2
     assert "unknown environment id" in capsys.readouterr().err
+
+
+def test_reproduce_robosuite_refuses_other_tasks(capsys):
+    from labcore.__main__ import main
+
+    assert main(["reproduce", "robosuite-dpo", "--task", "Stack", "--profile", "smoke", "--out", "unused.json"]) == 2
+    assert "Lift only" in capsys.readouterr().err
