@@ -25,7 +25,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -58,23 +58,34 @@ def rollout_with_poses(env, policy, job: EpisodeJob) -> RecordedRollout:
     return RecordedRollout(episode, recorder.trajectory())
 
 
+def replay_states(episode: Episode, env, steps: int | None = None) -> Iterator[int]:
+    """Reset ``env`` as the episode's job did and feed back its executed actions, yielding ``t`` once the
+    simulator is in the state after step ``t`` (0 = after the reset), for ``t = 0..steps`` (default: all).
+
+    Every observation is compared with the stored one; the first that differs by more than
+    ``REPLAY_TOLERANCE`` raises :class:`ReplayMismatchError`.
+    """
+    spec = episode.job.env
+    set_goal(env, spec)
+    obs, _ = env.reset(seed=episode.job.seed)
+    actions = episode.actions if steps is None else episode.actions[:steps]
+    for t in range(len(actions) + 1):
+        if t > 0:
+            obs, *_ = env.step(actions[t - 1].astype(env.action_space.dtype))
+        gap = float(np.max(np.abs(np.asarray(obs) - episode.observations[t])))
+        if gap > REPLAY_TOLERANCE:
+            raise ReplayMismatchError(f"re-simulating episode {episode.episode_id} of {spec.env_id} gave an observation {gap:.3g} away from the "
+                                      f"stored one at step {t} (tolerance {REPLAY_TOLERANCE}); the dataset was made with another simulator version or goal.")
+        yield t
+
+
 def resimulate(episode: Episode, env=None) -> BodyTrajectory:
     """Body poses of a stored episode, by resetting as its job did and replaying its executed actions."""
-    spec = episode.job.env
-    env = env if env is not None else make_env_from_spec(spec)
-    set_goal(env, spec)
+    env = env if env is not None else make_env_from_spec(episode.job.env)
     _, data = mujoco_handles(env)
     recorder = PoseRecorder()
-    obs, _ = env.reset(seed=episode.job.seed)
-    recorder.capture(data, 0)
-    worst = float(np.max(np.abs(np.asarray(obs) - episode.observations[0])))
-    for t, action in enumerate(episode.actions, start=1):
-        obs, *_ = env.step(action.astype(env.action_space.dtype))
+    for t in replay_states(episode, env):
         recorder.capture(data, t)
-        worst = max(worst, float(np.max(np.abs(np.asarray(obs) - episode.observations[t]))))
-    if worst > REPLAY_TOLERANCE:
-        raise ReplayMismatchError(f"re-simulating episode {episode.episode_id} of {spec.env_id} gave observations up to {worst:.3g} away "
-                                  f"from the stored ones (tolerance {REPLAY_TOLERANCE}); the dataset was made with another simulator version or goal.")
     return recorder.trajectory()
 
 
@@ -301,7 +312,7 @@ STILL_CAMERAS: dict[str, tuple | str] = {
 def still_frames(episode: Episode, steps: Sequence[int], width: int = 400, height: int = 300, camera: tuple | str | None = None) -> list[np.ndarray]:
     """Offscreen RGB images ``[height, width, 3]`` of a stored episode at the given steps (0 = after reset).
 
-    Re-simulates the episode (checked like :func:`resimulate`) and renders with
+    Re-simulates the episode (checked by :func:`replay_states`) and renders with
     MuJoCo's offscreen renderer (``MUJOCO_GL=egl`` headless); shadows and
     multisampling are switched off, which on a CPU renderer makes a frame about
     30 times cheaper.
@@ -326,18 +337,10 @@ def still_frames(episode: Episode, steps: Sequence[int], width: int = 400, heigh
     groups = visual_geom_groups(episode.job.env.env_id)
     option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
     with mujoco.Renderer(model, height, width) as renderer:
-        def grab(t: int) -> None:
+        for t in replay_states(episode, env, steps=wanted[-1]):
             if t in wanted:
                 renderer.update_scene(data, camera=view, scene_option=option)
                 frames[t] = renderer.render().copy()
-
-        obs, _ = env.reset(seed=episode.job.seed)
-        grab(0)
-        for t, action in enumerate(episode.actions[:wanted[-1]], start=1):
-            obs, *_ = env.step(action.astype(env.action_space.dtype))
-            if np.max(np.abs(np.asarray(obs) - episode.observations[t])) > REPLAY_TOLERANCE:
-                raise ReplayMismatchError(f"episode {episode.episode_id} does not re-simulate at step {t}.")
-            grab(t)
     return [frames[t] for t in wanted]
 
 
