@@ -35,7 +35,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     from labcore.calibration import calibrate
 
-    result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers, args.max_steps)
+    result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers, args.max_steps, args.family)
     for target, sigma in result.targets.items():
         print(f"target {float(target):.0%}: noise {sigma:.3f} -> measured again {result.verified[target]:.1%}")
     write_json_atomic(args.out, dict(asdict(result), command=" ".join(["python -m labcore"] + sys.argv[1:])))
@@ -83,12 +83,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if args.task and args.task != ["Lift"]:
             raise ValueError("robosuite-dpo runs on Lift only; leave out --task.")
         result = reproduce_robosuite_dpo(args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir, policy_dir=args.policy_dir)
+    elif args.experiment == "ppl-study":
+        from labcore.policy_label_study import run_study
+
+        result = run_study(args.profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, max_cells=args.max_cells)
+        print(f"{result['cells_done']} of {result['cells_planned']} cells done" + (f"; missing: {len(result['missing_cells'])}" if result["missing_cells"] else ""))
+        result["total_s"] = sum(r["timings_s"]["train"] + r["timings_s"]["evaluate"] for t in result["tasks"].values() for c in t.values()
+                                for m in c["methods"].values() for r in m["per_seed"])
     elif args.experiment == "ppl-metaworld":
         from labcore.ppl_study import run_ppl_study
 
         result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-metaworld.")
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, ppl-metaworld.")
     result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
@@ -146,13 +153,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--family", choices=["gaussian", "mixture"], default="gaussian",
+                   help="gaussian: levels are noise stds (clipped); mixture: levels are the probability of a uniform action (notebook 04)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("reproduce", help="reproduce a seed experiment and write its result file")
-    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-metaworld"],
-                   help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-metaworld: PPL vs CPL on policy-labelled data (notebook 04); "
-                        "robosuite-dpo: both on Robosuite Lift (notebook 05)")
+    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld"],
+                   help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-study: PPL vs CPL on regret labels, resumable by cell (notebook 04); "
+                        "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05)")
     p.add_argument("--task", nargs="+", default=None,
                    help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-metaworld: default, the profile's tasks)")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
@@ -161,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--rrd-dir", default=None, help="stream each method's training curves to Rerun recordings in this folder")
     p.add_argument("--policy-dir", default=None, help="keep every final policy as <dir>/<method>.pt (metaworld-dpo, robosuite-dpo)")
+    p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now (the rest on a later run)")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")

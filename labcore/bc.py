@@ -14,6 +14,12 @@ errors. Both cases use the same target, read from the policy-label fields.
 A dataset without policy labels has only the executed actions; BC on such data
 (``target="executed_action"``, all episodes) is the label-free baseline of
 notebook 04.
+
+With ``truncate=True`` (or ``squash=True``) the clone is a bounded policy
+(:class:`labcore.models.BoundedGaussianMLPPolicy`) fitted by maximum
+likelihood of the executed actions, ``-mean log pi(a_t|s_t)``, with a learned
+state-independent log std (``learn_log_std``): the starting point of the PPL
+study, whose data hold bounded actions with exact densities.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
+from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, policy_from_config
 from labcore.rollouts import Episode
 
 
@@ -45,6 +51,12 @@ class BCConfig:
     """Regression target: ``behaviour_mean`` (the clipped policy-label mean) or ``executed_action`` (what a label-free dataset holds)."""
     seed: int = 0
     """Seeds the initial weights and the minibatch order."""
+    squash: bool = False
+    """Fit a squashed Gaussian by maximum likelihood instead of a clipped Gaussian's mean by MSE."""
+    truncate: bool = False
+    """Fit a truncated Gaussian (around ``tanh(mu(s))``) by maximum likelihood instead."""
+    learn_log_std: bool = False
+    """Learn the (state-independent) log std too; only maximum likelihood gives it a gradient (``squash``)."""
 
 
 def demonstration_arrays(
@@ -70,7 +82,8 @@ def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: b
     obs, actions = demonstration_arrays(episodes, config.successful_only, target=config.target)
     generator = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)
-    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=obs.shape[1], act_dim=actions.shape[1], init_log_std=config.log_std))
+    policy = policy_from_config(GaussianMLPConfig(obs_dim=obs.shape[1], act_dim=actions.shape[1], init_log_std=config.log_std,
+                                                  squash=config.squash, truncate=config.truncate, learn_log_std=config.learn_log_std))
     optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
     obs_t, act_t = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(actions, dtype=torch.float32)
     history = []
@@ -80,13 +93,16 @@ def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: b
         total = 0.0
         for k in range(0, len(order), config.batch_size):
             idx = order[k:k + config.batch_size]
-            loss = (policy.mean(obs_t[idx]) - act_t[idx]).pow(2).sum(-1).mean()
+            if config.squash or config.truncate:
+                loss = -policy.log_prob(obs_t[idx], act_t[idx]).mean()
+            else:
+                loss = (policy.mean(obs_t[idx]) - act_t[idx]).pow(2).sum(-1).mean()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             total += loss.item() * len(idx)
         history.append(total / len(order))
-        bar.set_postfix(mse=f"{history[-1]:.4f}")
+        bar.set_postfix(loss=f"{history[-1]:.4f}")
     policy.eval()
     return policy, history
 

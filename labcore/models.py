@@ -6,6 +6,21 @@ that is either fixed (a buffer) or learned (a parameter). The mean head is
 linear, without tanh, as in the seed report: the mean may leave the action box,
 and the simulator receives the clipped action.
 
+Two bounded variants (notebook 04's PPL study), whose actions always lie
+inside the box ``[-1, 1]^d`` and whose :meth:`GaussianMLPPolicy.log_prob` is
+the exact density of the executed action:
+
+* ``squash=True``: a **squashed Gaussian**, ``a = tanh(u)``, ``u ~ N(mu(s), s^2)``,
+  density ``log N(atanh a; mu, s^2) - sum_i log(1 - a_i^2)``;
+* ``truncate=True``: a **truncated Gaussian** on the box around the bounded
+  mean ``m = tanh(mu(s))``, density
+  ``sum_i [log N(a_i; m_i, s^2) - log(Phi((1 - m_i)/s) - Phi((-1 - m_i)/s))]``.
+  Its log-density stays within a few nats for any action in the box, where
+  the squashed Gaussian's ``atanh`` sends actions near the limits (uniform
+  random ones included) to very large values that dominate every gradient.
+
+Both act deterministically with ``tanh(mu(s))``.
+
 Log-probabilities are returned per step, ``[batch, T]``; reducing them to a
 trajectory score is an explicit choice (:func:`reduce_steps`, ``sum`` or
 ``mean``) because it changes DPO's behaviour a great deal.
@@ -46,6 +61,22 @@ class GaussianMLPConfig:
     """Initial (or fixed) log standard deviation of every action dimension."""
     learn_log_std: bool = False
     """Train the log std (a parameter) or keep it fixed (a buffer)."""
+    squash: bool = False
+    """A squashed Gaussian (``tanh`` of the Gaussian sample; bounded actions, exact density) instead of a clipped one."""
+    truncate: bool = False
+    """A Gaussian truncated to the action box around ``tanh(mu(s))`` (bounded actions, exact density)."""
+
+    def __post_init__(self) -> None:
+        if self.squash and self.truncate:
+            raise ValueError("choose one bounded policy: squash or truncate, not both.")
+
+    @property
+    def bounded(self) -> bool:
+        return self.squash or self.truncate
+
+
+ATANH_LIMIT = 1 - 1e-6
+"""Actions are clamped to ``[-ATANH_LIMIT, ATANH_LIMIT]`` before ``atanh`` in float32 (1 - 1e-6 is about 17 float32 steps below 1)."""
 
 
 def layernorm_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -89,19 +120,76 @@ class GaussianMLPPolicy(nn.Module):
         return self.log_prob_given_mean(self.mean(obs), actions)
 
     def log_prob_given_mean(self, mu: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """``log N(a; mu, exp(log_std)^2)`` summed over actions, for a mean already computed (saves a forward pass)."""
-        z = (actions - mu) * torch.exp(-self.log_std)
+        """``log N(a; mu, exp(log_std)^2)`` summed over actions, for a mean already computed (saves a forward pass).
+
+        Squashed: ``log N(atanh a; mu, s^2) - sum_i log(1 - a_i^2)``, with ``mu`` the pre-tanh mean.
+        """
+        if self.config.squash:
+            actions = actions.clamp(-ATANH_LIMIT, ATANH_LIMIT)
+            jacobian = torch.log1p(-actions.pow(2)).sum(-1)
+            return self._gaussian(mu, torch.atanh(actions)) - jacobian
+        if self.config.truncate:
+            m, std = torch.tanh(mu), torch.exp(self.log_std)
+            mass = torch.special.ndtr((1 - m) / std) - torch.special.ndtr((-1 - m) / std)
+            return self._gaussian(m, actions) - torch.log(mass).sum(-1)
+        return self._gaussian(mu, actions)
+
+    def _gaussian(self, mu: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        z = (x - mu) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def act_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action: ``mu(s)``, or ``tanh(mu(s))`` when squashed."""
+        mu = self.mean(obs)
+        return torch.tanh(mu) if self.config.bounded else mu
 
     @torch.no_grad()
     def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Behaviour-policy interface (numpy in, numpy out) used by rollouts."""
+        """Behaviour-policy interface (numpy in, numpy out) used by rollouts (unsquashed policies)."""
         mu = self.mean(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
         return mu.numpy().astype(np.float64), torch.exp(self.log_std).expand_as(mu).numpy().astype(np.float64)
 
     @property
     def policy_id(self) -> str:
         return f"gaussian_mlp/{getattr(self, '_source', 'in-memory')}"
+
+
+class BoundedGaussianMLPPolicy(GaussianMLPPolicy):
+    """A squashed or truncated Gaussian MLP (see the module docstring): bounded actions with an exact density.
+
+    Rollouts call :meth:`sample_bounded` (see :func:`labcore.policies.sample_action`); the executed
+    action is the sample itself and ``log_prob`` is its density.
+    """
+
+    def __init__(self, config: GaussianMLPConfig = GaussianMLPConfig(squash=True)):
+        if not config.bounded:
+            raise ValueError("BoundedGaussianMLPPolicy needs a config with squash=True or truncate=True; use policy_from_config.")
+        super().__init__(config)
+
+    @torch.no_grad()
+    def sample_bounded(self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False):
+        """One action with its policy-label fields (pre-tanh mean and std, exact log-density)."""
+        from labcore.policies import ActionSample, squashed_gaussian_log_density, truncated_gaussian_log_density
+
+        mean = self.mean(torch.as_tensor(np.asarray(obs), dtype=torch.float32)).numpy().astype(np.float64)
+        std = np.exp(self.log_std.detach().numpy().astype(np.float64)) * np.ones_like(mean)
+        if deterministic:
+            action = np.tanh(mean)
+            return ActionSample(action, action, mean, np.zeros_like(mean), float("inf"))
+        if self.config.truncate:
+            from scipy.special import ndtr, ndtri
+
+            m = np.tanh(mean)
+            low, high = ndtr((-1 - m) / std), ndtr((1 - m) / std)
+            action = np.clip(m + std * ndtri(low + (high - low) * rng.random(mean.shape)), -1 + 1e-12, 1 - 1e-12)
+            return ActionSample(action, action, mean, std, float(truncated_gaussian_log_density(action, m, std)))
+        action = np.clip(np.tanh(mean + std * rng.standard_normal(mean.shape)), -1 + 1e-12, 1 - 1e-12)
+        return ActionSample(action, action, mean, std, float(squashed_gaussian_log_density(action, mean, std)))
+
+
+def policy_from_config(config: GaussianMLPConfig) -> GaussianMLPPolicy:
+    """A fresh policy of the class the config describes (squashed or not)."""
+    return BoundedGaussianMLPPolicy(config) if config.bounded else GaussianMLPPolicy(config)
 
 
 def reduce_steps(logp: torch.Tensor, reduction: Literal["sum", "mean"], mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -148,12 +236,18 @@ def load_policy(path: str | os.PathLike) -> GaussianMLPPolicy:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}; train one with labcore.bc or pass 'scripted'.")
-    blob = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        # weights_only: a checkpoint holds tensors, numbers, strings, lists and dicts; anything else (a pickled
+        # callable in a file someone sent) is refused before it can run
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError or EOFError by case
+        raise ValueError(f"{path} is not a labcore policy checkpoint, or holds objects other than tensors and plain data "
+                         f"({type(err).__name__}); it was not loaded. Train or export it with labcore.models.save_policy.") from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a labcore policy checkpoint (expected format {CHECKPOINT_FORMAT!r}).")
     config = dict(blob["config"])
     config["hidden"] = tuple(config["hidden"])
-    policy = GaussianMLPPolicy(GaussianMLPConfig(**config))
+    policy = policy_from_config(GaussianMLPConfig(**config))
     policy.load_state_dict(blob["state_dict"])
     policy.eval()
     policy._source = path.name

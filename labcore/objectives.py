@@ -74,6 +74,26 @@ def cpl_bc_loss(
     return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
 
 
+def biased_preference_loss(score_a: torch.Tensor, score_b: torch.Tensor, y: torch.Tensor, bias: float = 1.0) -> torch.Tensor:
+    """Preference loss with soft targets and CPL's conservative bias, ``[B]``:
+
+    ``y softplus(-(S_a - bias S_b)) + (1 - y) softplus(-(S_b - bias S_a))``,
+
+    where ``y = P(a preferred)`` (1, 0, or 0.5 for a tie) and ``bias`` in (0, 1]
+    (1: the plain Bradley-Terry ``-log sigmoid``). With ``y = 1`` it is
+    :func:`cpl_loss`'s ``softplus(-(S_w - lam S_l))``; it is the official CPL
+    code's ``biased_bce_with_logits`` with the label read the other way round.
+    """
+    if not (0 < bias <= 1):
+        raise ValueError(f"the conservative bias must lie in (0, 1]; got {bias}.")
+    return y * F.softplus(-(score_a - bias * score_b)) + (1 - y) * F.softplus(-(score_b - bias * score_a))
+
+
+def segment_nll(logp_a_steps: torch.Tensor, logp_b_steps: torch.Tensor) -> torch.Tensor:
+    """The BC term of CPL+BC as released (``bc_data: all``): mean negative log-likelihood over every step of *both* segments, ``[B, T]`` x 2 -> ``[B]``."""
+    return -0.5 * (logp_a_steps.mean(-1) + logp_b_steps.mean(-1))
+
+
 def lookahead_kl(kl_steps: torch.Tensor, gamma: float, horizon: int) -> torch.Tensor:
     """``D_t = sum_{k=1..horizon, t+k<T} gamma^k kl_{t+k}``: ``kl_steps [B, T]`` -> ``[B, T]``."""
     if horizon < 0:

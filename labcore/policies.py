@@ -9,6 +9,20 @@ the stored log-density is ``+inf``.
 
 Policies here are numpy-only; the learned torch policy lives in
 :mod:`labcore.models` and offers the same ``action_distribution`` method.
+
+**Bounded policies** (notebook 04) act inside the action box by construction,
+so the executed action *is* the sample and its density is exact; no clipping
+hides part of the distribution. They offer ``sample_bounded(obs, rng,
+deterministic)`` instead of a Gaussian, and :func:`sample_action` uses it when
+present. Two kinds:
+
+* a **squashed Gaussian** ``a = tanh(u)``, ``u ~ N(m, s^2)``: density
+  ``log p(a) = log N(atanh a; m, s^2) - sum_i log(1 - a_i^2)`` (change of
+  variables);
+* the **uniform mixture** of the PPL study's behaviour policies: with
+  probability ``eps`` a uniform action in ``[-1, 1]^d``, otherwise the squashed
+  Gaussian around the expert's action, so
+  ``log p(a) = logaddexp(log eps - d log 2, log(1 - eps) + log q(a))``.
 """
 
 from __future__ import annotations
@@ -67,7 +81,15 @@ class ActionSample:
 def sample_action(
     policy: BehaviourPolicy, obs: np.ndarray, rng: np.random.Generator, low: np.ndarray, high: np.ndarray, deterministic: bool = False
 ) -> ActionSample:
-    """Draw an action from ``policy`` with ``rng`` (or take the mean when ``deterministic``)."""
+    """Draw an action from ``policy`` with ``rng`` (or take the mean when ``deterministic``).
+
+    Bounded policies (with ``sample_bounded``) sample themselves; their action is never clipped.
+    """
+    if hasattr(policy, "sample_bounded"):
+        step = policy.sample_bounded(obs, rng, deterministic)
+        if not np.all(np.isfinite(step.executed)):
+            raise FloatingPointError(f"policy {policy.policy_id!r} produced a non-finite action {step.executed}.")
+        return step
     mean, std = policy.action_distribution(obs)
     mean = np.asarray(mean, dtype=np.float64)
     std = np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
@@ -80,6 +102,51 @@ def sample_action(
         sampled=sampled, executed=np.clip(sampled, low, high), mean=mean, std=std.copy(),
         log_prob=float(gaussian_log_density(sampled, mean, std)),
     )
+
+
+def squashed_gaussian_log_density(action: np.ndarray, pre_mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``log p(a)`` of ``a = tanh(u)``, ``u ~ N(pre_mean, diag(std^2))``, over the last axis.
+
+    ``log N(atanh a; m, s^2) - sum_i log(1 - a_i^2)``; ``a`` must lie strictly inside (-1, 1).
+    """
+    action = np.asarray(action, float)
+    if np.any(np.abs(action) >= 1):
+        raise ValueError("a squashed Gaussian only puts density strictly inside (-1, 1); got an action on or outside the box.")
+    return gaussian_log_density(np.arctanh(action), pre_mean, std) - np.log1p(-action**2).sum(-1)
+
+
+def truncated_gaussian_log_density(action: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``log p(a)`` of ``N(mean, diag(std^2))`` truncated to ``[-1, 1]^d``, over the last axis (``mean`` inside the box)."""
+    from scipy.special import ndtr
+
+    action, mean, std = np.broadcast_arrays(np.asarray(action, float), np.asarray(mean, float), np.asarray(std, float))
+    if np.any(np.abs(action) > 1):
+        raise ValueError("a truncated Gaussian puts no density outside [-1, 1].")
+    mass = ndtr((1 - mean) / std) - ndtr((-1 - mean) / std)
+    return gaussian_log_density(action, mean, std) - np.log(mass).sum(-1)
+
+
+def uniform_mixture_log_density(action: np.ndarray, epsilon: float, pre_mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``log(eps 2^-d + (1 - eps) q(a))`` with ``q`` the squashed Gaussian, over the last axis."""
+    action = np.asarray(action, float)
+    d = action.shape[-1]
+    log_uniform = np.log(epsilon) - d * np.log(2.0) if epsilon > 0 else -np.inf
+    log_q = squashed_gaussian_log_density(action, pre_mean, std) if epsilon < 1 else -np.inf
+    return np.logaddexp(log_uniform, np.log1p(-epsilon) + log_q if epsilon < 1 else -np.inf)
+
+
+SQUASH_LIMIT = 0.995
+"""Expert actions are clipped to ``[-SQUASH_LIMIT, SQUASH_LIMIT]`` before ``atanh``: the scripted
+experts saturate at +-1, where the pre-tanh mean would be infinite."""
+
+
+def _expert_mean(expert, obs: np.ndarray) -> np.ndarray:
+    import warnings
+
+    with warnings.catch_warnings():  # the scripted gains exceed [-1, 1] by design; the lab clips
+        warnings.simplefilter("ignore", UserWarning)
+        # a copy: some experts edit the array they are given (door opening shifts obs[4] by 0.05 in place)
+        return np.asarray(expert.get_action(np.array(obs, dtype=np.float64, copy=True)), dtype=np.float64)
 
 
 class NoisyScriptedPolicy:
@@ -97,12 +164,79 @@ class NoisyScriptedPolicy:
         self.policy_id = f"scripted/{task}/noise={self.noise_std:g}"
 
     def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        import warnings
-
-        with warnings.catch_warnings():  # the scripted gains exceed [-1, 1] by design; the lab clips
-            warnings.simplefilter("ignore", UserWarning)
-            mean = np.asarray(self._expert.get_action(obs), dtype=np.float64)
+        mean = _expert_mean(self._expert, obs)
         return mean, np.full_like(mean, self.noise_std)
+
+
+class UniformMixtureScriptedPolicy:
+    """The PPL study's behaviour policy: Meta-World's scripted expert, bounded, with an exact density.
+
+    At each step, with probability ``1 - epsilon`` the squashed Gaussian
+    ``tanh(u)``, ``u ~ N(atanh(clip(mu_E(s), +-SQUASH_LIMIT)), std^2)`` around
+    the expert's action ``mu_E(s)``; with probability ``epsilon`` a *distractor*:
+
+    * ``"uniform"``: a uniform action in ``[-1, 1]^d``;
+    * ``"reverse"``: the same squashed Gaussian around the expert's action with
+      its hand-motion part (all but the last, gripper, dimension) reversed, a
+      hesitant policy that steps back as often as ``epsilon`` says.
+
+    The recorded ``log_prob`` is the exact mixture density of the executed
+    action; ``action_mean`` and ``action_std`` record the expert component's
+    pre-tanh parameters. ``deterministic`` plays ``tanh`` of that mean.
+    """
+
+    DISTRACTORS = ("uniform", "reverse")
+
+    def __init__(self, task: str, epsilon: float, noise_std: float = 0.1, distractor: str = "uniform"):
+        if not (0 <= epsilon <= 1):
+            raise ValueError(f"epsilon is a probability; got {epsilon}.")
+        if not np.isfinite(noise_std) or noise_std <= 0:
+            raise ValueError(f"noise_std must be a finite number > 0; got {noise_std}.")
+        if distractor not in self.DISTRACTORS:
+            raise ValueError(f"distractor must be one of {self.DISTRACTORS}; got {distractor!r}.")
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)}.")
+        self._expert = ENV_POLICY_MAP[task]()
+        self.epsilon, self.noise_std, self.distractor = float(epsilon), float(noise_std), distractor
+        tag = "" if distractor == "uniform" else f"/{distractor}"
+        self.policy_id = f"mixture/{task}/eps={self.epsilon:g}/std={self.noise_std:g}{tag}"
+
+    def pre_tanh_mean(self, obs: np.ndarray) -> np.ndarray:
+        return np.arctanh(np.clip(_expert_mean(self._expert, obs), -SQUASH_LIMIT, SQUASH_LIMIT))
+
+    def log_density(self, action: np.ndarray, mean: np.ndarray) -> float:
+        """Exact ``log p(a | s)`` given the expert component's pre-tanh ``mean``."""
+        std = np.full_like(mean, self.noise_std)
+        if self.distractor == "uniform":
+            return float(uniform_mixture_log_density(action, self.epsilon, mean, std))
+        reverse = _reversed_motion(mean)
+        parts = [np.log(self.epsilon) + squashed_gaussian_log_density(action, reverse, std) if self.epsilon > 0 else -np.inf,
+                 np.log1p(-self.epsilon) + squashed_gaussian_log_density(action, mean, std) if self.epsilon < 1 else -np.inf]
+        return float(np.logaddexp(*parts))
+
+    def sample_bounded(self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False) -> "ActionSample":
+        mean = self.pre_tanh_mean(obs)
+        std = np.full_like(mean, self.noise_std)
+        if deterministic:
+            action = np.tanh(mean)
+            return ActionSample(action, action, mean, np.zeros_like(mean), float("inf"))
+        # draw every part every step so the random stream does not depend on which part was chosen
+        uniform, gaussian, pick = rng.uniform(-1.0, 1.0, mean.shape), rng.standard_normal(mean.shape), rng.random()
+        if pick < self.epsilon:
+            action = uniform if self.distractor == "uniform" else np.tanh(_reversed_motion(mean) + std * gaussian)
+        else:
+            action = np.tanh(mean + std * gaussian)
+        # float64 tanh rounds to exactly +-1 only for |u| > 19, far outside any sane mean + noise
+        action = np.clip(action, -1 + 1e-12, 1 - 1e-12)
+        return ActionSample(action, action, mean, std, self.log_density(action, mean))
+
+
+def _reversed_motion(pre_mean: np.ndarray) -> np.ndarray:
+    out = -pre_mean
+    out[..., -1] = pre_mean[..., -1]  # the gripper command is kept
+    return out
 
 
 class PointMassPD:
@@ -201,6 +335,13 @@ class LiftScripted:
         mean[3:6] = self.rotation_command(obs[self.EEF_QUAT])
         mean[6] = gripper
         return mean, np.full(7, self.noise_std)
+
+
+def mixture_policy(env_id: str, epsilon: float, noise_std: float = 0.1, distractor: str = "uniform") -> UniformMixtureScriptedPolicy:
+    """The bounded behaviour policy of the PPL study for a Meta-World ``env_id``."""
+    if not env_id.startswith("metaworld/"):
+        raise ValueError(f"the mixture behaviour policy wraps Meta-World's scripted experts; got {env_id!r}.")
+    return UniformMixtureScriptedPolicy(env_id[len("metaworld/"):], epsilon, noise_std, distractor)
 
 
 def scripted_policy(env_id: str, noise_std: float) -> BehaviourPolicy:

@@ -25,19 +25,24 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 
 from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec, set_goal
-from labcore.policies import BehaviourPolicy, sample_action, scripted_policy
+from labcore.policies import BehaviourPolicy, mixture_policy, sample_action, scripted_policy
 
 
 @dataclass(frozen=True)
 class PolicySpec:
     """A behaviour policy that a worker process can rebuild."""
 
-    kind: Literal["scripted", "checkpoint"]
-    """``scripted``: the task's scripted expert; ``checkpoint``: a saved Gaussian MLP."""
+    kind: Literal["scripted", "checkpoint", "mixture"]
+    """``scripted``: the task's scripted expert; ``checkpoint``: a saved Gaussian MLP; ``mixture``: the
+    bounded uniform-mixture behaviour policy of the PPL study (:class:`labcore.policies.UniformMixtureScriptedPolicy`)."""
     noise_std: float | None = None
-    """Gaussian action noise; for a checkpoint, ``None`` keeps the policy's own std."""
+    """Gaussian action noise; for a checkpoint, ``None`` keeps the policy's own std; for ``mixture``, the squashed Gaussian's pre-tanh std."""
     checkpoint: str | None = None
     """Path of the checkpoint (``kind == 'checkpoint'``)."""
+    epsilon: float | None = None
+    """``mixture``: probability of the distractor at each step."""
+    distractor: str = "uniform"
+    """``mixture``: ``uniform`` (a uniform random action) or ``reverse`` (the expert's hand motion reversed)."""
 
     @staticmethod
     def parse(text: str, noise_std: float | None = None) -> "PolicySpec":
@@ -51,12 +56,14 @@ class PolicySpec:
     def build(self, env_id: str) -> BehaviourPolicy:
         if self.kind == "scripted":
             return scripted_policy(env_id, self.noise_std or 0.0)
+        if self.kind == "mixture":
+            return mixture_policy(env_id, float(self.epsilon), 0.1 if self.noise_std is None else self.noise_std, self.distractor)
         if self.kind == "checkpoint":
             from labcore.models import load_policy
 
             policy = load_policy(self.checkpoint)
             return policy if self.noise_std is None else WithFixedStd(policy, self.noise_std)
-        raise ValueError(f"unknown policy kind {self.kind!r}; use 'scripted' or 'checkpoint'.")
+        raise ValueError(f"unknown policy kind {self.kind!r}; use 'scripted', 'mixture' or 'checkpoint'.")
 
 
 class WithFixedStd:

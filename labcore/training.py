@@ -58,19 +58,21 @@ class EpisodeTensors:
     """The behaviour policy's std, ``[N, T, act_dim]``."""
     rewards: torch.Tensor
     """``[N, T]``."""
+    behaviour_log_prob: torch.Tensor | None = None
+    """``log mu(a_t | s_t)`` of the recorded action under its behaviour policy (the policy label's density), ``[N, T]``."""
 
     @staticmethod
     def from_episodes(episodes: list[Episode]) -> "EpisodeTensors":
         T = max(len(e) for e in episodes)
         N, obs_dim, act_dim = len(episodes), episodes[0].observations.shape[1], episodes[0].actions.shape[1]
         obs, act, mean = np.zeros((N, T, obs_dim)), np.zeros((N, T, act_dim)), np.zeros((N, T, act_dim))
-        std, mask, rew = np.ones((N, T, act_dim)), np.zeros((N, T)), np.zeros((N, T))
+        std, mask, rew, logp = np.ones((N, T, act_dim)), np.zeros((N, T)), np.zeros((N, T)), np.zeros((N, T))
         for i, e in enumerate(episodes):
             n = len(e)
             obs[i, :n], act[i, :n], mean[i, :n], std[i, :n] = e.observations[:-1], e.sampled_actions, e.action_mean, e.action_std
-            mask[i, :n], rew[i, :n] = 1.0, e.rewards
+            mask[i, :n], rew[i, :n], logp[i, :n] = 1.0, e.rewards, e.log_prob
         f = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-        return EpisodeTensors(f(obs), f(act), f(mask), f(mean), f(std), f(rew))
+        return EpisodeTensors(f(obs), f(act), f(mask), f(mean), f(std), f(rew), f(logp))
 
 
 @dataclass

@@ -23,3 +23,23 @@ def test_out_of_range_and_bad_grids():
         noise_for_target(np.array([0.1, 0.2]), np.array([0.9, 0.8]), 0.5)
     with pytest.raises(ValueError, match="increasing"):
         noise_for_target(np.array([0.2, 0.1]), np.array([0.9, 0.8]), 0.85)
+
+
+def test_families_build_their_behaviour_policies():
+    from labcore.calibration import MIXTURE_STD, behaviour_spec
+    from labcore.policies import NoisyScriptedPolicy, UniformMixtureScriptedPolicy
+
+    gaussian, mixture = behaviour_spec("gaussian", 0.3), behaviour_spec("mixture", 0.4)
+    assert isinstance(gaussian.build("metaworld/door-open-v3"), NoisyScriptedPolicy) and gaussian.noise_std == 0.3
+    built = mixture.build("metaworld/door-open-v3")
+    assert isinstance(built, UniformMixtureScriptedPolicy) and built.epsilon == 0.4 and built.noise_std == MIXTURE_STD
+    with pytest.raises(ValueError, match="family"):
+        behaviour_spec("sticky", 0.1)
+
+
+def test_committed_mixture_calibrations_cover_the_ppl_tasks():
+    from labcore.policy_label_study import PPL_TASKS, behaviour_levels
+
+    for task in PPL_TASKS:
+        levels = behaviour_levels(task)
+        assert 0 < levels["0.5"] < levels["0.2"] < 1, f"{task}: the 20% policy needs more uniform actions than the 50% one"

@@ -74,6 +74,23 @@ def test_checkpoint_round_trip(tmp_path):
         load_policy(tmp_path / "missing.pt")
 
 
+class _RunsOnLoad:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("touch RAN_ON_LOAD",))
+
+
+def test_a_checkpoint_with_a_pickled_callable_is_refused_without_running_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=4, act_dim=2, hidden=(8,)))
+    blob = {"format": "labcore.gaussian_mlp/1", "config": {}, "state_dict": policy.state_dict(), "training": _RunsOnLoad()}
+    torch.save(blob, tmp_path / "crafted.pt")
+    with pytest.raises(ValueError, match="not loaded"):
+        load_policy(tmp_path / "crafted.pt")
+    assert not (tmp_path / "RAN_ON_LOAD").exists()
+
+
 def lift_obs(eef, cube, width=0.08, finger_speed=0.0):
     obs = np.zeros(42)
     obs[0:3], obs[32:35] = eef, cube

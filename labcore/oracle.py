@@ -1,0 +1,215 @@
+"""Regret labels from a scripted oracle: save the simulator, ask the expert how well it would do, restore.
+
+CPL and PPL are derived for preferences that follow a segment's *regret*
+(its summed advantage), not its raw return. The CPL paper's data label a
+segment ``sigma = (s_0, a_0, ..., s_L)`` by
+
+    ``score(sigma) = sum_{t<L} gamma^t r_t + gamma^L V(s_L) - V(s_0)``,
+
+the discounted advantage sum under an oracle value function ``V``. Raw
+segment returns mostly say *when* a segment was cut (late segments of a
+successful episode collect more reward whatever their actions), which is why
+the lab's earlier return labels were near chance on action quality.
+
+The CPL paper's oracle is a SAC critic trained for a million steps; the lab
+has none, but it has a competent scripted expert and a simulator whose state
+can be saved and restored. So ``V(s_t)`` here is the discounted return of the
+noise-free expert rolled out from the restored state ``s_t`` to the episode's
+end (step ``T``): a Monte-Carlo value of *the expert's* policy, not of the
+optimal one. Rolling out to the episode's end (not a fixed horizon) makes the
+sum telescope: the score of a segment equals the expert's return from ``s_0``
+with the segment's actions swapped in for the expert's, minus the expert's own.
+
+Restoring a Meta-World environment exactly takes more than MuJoCo's state:
+
+* ``mujoco.mj_setState`` with the full integration state (time, positions,
+  velocities, controls, mocap, the solver's warm start), then ``mj_forward``
+  (recomputes positions of sites and bodies), then ``mj_setState`` again
+  (``mj_forward`` overwrites the warm start, which left residuals of about
+  5e-4 in a continuation);
+* the environment's Python attributes (step counter, the previous frame of the
+  stacked observation, initial positions the reward reads), **except** arrays
+  that are views into ``MjData``: Meta-World keeps some (``init_left_pad``) as
+  live views, and restoring a frozen copy of them would freeze the reward.
+
+No library offers this for Meta-World (its ``get_env_state``/``set_env_state``
+skip the Python attributes and the warm start), hence this module.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from labcore.rollouts import Episode
+
+_VIEW_CACHE = "_labcore_views_of_data"
+_NOT_STATE = frozenset({"model", "data", "mujoco_renderer", "observation_space", "action_space", "_random_reset_space", "goal_space",
+                        "hand_space", "_ezpickle_args", "_ezpickle_kwargs", "fullpath", _VIEW_CACHE})
+"""Attributes that are fixed after construction or are the simulator itself."""
+
+
+def _views_of_data(base) -> frozenset[str]:
+    """Names of the environment's array attributes that share memory with its ``MjData`` (cached on the instance)."""
+    if _VIEW_CACHE not in vars(base):
+        arrays = []
+        for name in dir(base.data):
+            if name.startswith("_"):
+                continue
+            try:
+                value = getattr(base.data, name)
+            except Exception:  # noqa: BLE001 - some MjData properties raise for empty models
+                continue
+            if isinstance(value, np.ndarray):
+                arrays.append(value)
+        setattr(base, _VIEW_CACHE, frozenset(k for k, v in vars(base).items()
+                                             if isinstance(v, np.ndarray) and any(np.shares_memory(v, a) for a in arrays)))
+    return getattr(base, _VIEW_CACHE)
+
+
+@dataclass
+class SimulatorSnapshot:
+    """Everything needed to put a Meta-World environment back into one state."""
+
+    physics: np.ndarray
+    """``mj_getState(..., mjSTATE_INTEGRATION)``."""
+    attributes: dict
+    """Deep copies of the environment's Python state (views into ``MjData`` excluded)."""
+    elapsed_steps: int | None
+    """The ``TimeLimit`` wrapper's counter, if there is one."""
+
+    @staticmethod
+    def capture(env) -> "SimulatorSnapshot":
+        import mujoco
+
+        base = env.unwrapped
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, physics, spec)
+        skip = _NOT_STATE | _views_of_data(base)
+        attributes = {k: copy.deepcopy(v) for k, v in vars(base).items() if k not in skip}
+        return SimulatorSnapshot(physics, attributes, _time_limit(env))
+
+    def restore(self, env) -> None:
+        import mujoco
+
+        base = env.unwrapped
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mujoco.mj_setState(base.model, base.data, self.physics, spec)
+        mujoco.mj_forward(base.model, base.data)
+        mujoco.mj_setState(base.model, base.data, self.physics, spec)  # mj_forward overwrote the warm start
+        vars(base).update(copy.deepcopy(self.attributes))  # copies again: a snapshot can be restored many times
+        if self.elapsed_steps is not None:
+            _set_time_limit(env, self.elapsed_steps)
+
+
+def _time_limit_wrapper(env):
+    import gymnasium as gym
+
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            return env
+        env = env.env
+    return None
+
+
+def _time_limit(env) -> int | None:
+    wrapper = _time_limit_wrapper(env)
+    return None if wrapper is None else int(wrapper._elapsed_steps)
+
+
+def _set_time_limit(env, steps: int) -> None:
+    _time_limit_wrapper(env)._elapsed_steps = steps
+
+
+def expert_rollout(env, obs: np.ndarray, expert, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Play the noise-free ``expert`` (clipped to the action box) for ``steps`` steps from the current state.
+
+    Returns ``(rewards [steps], observations [steps, obs_dim])``; steps the
+    unwrapped environment, so no time limit cuts it short.
+    """
+    base = env.unwrapped
+    low, high = env.action_space.low, env.action_space.high
+    rewards, observations = np.zeros(steps), np.zeros((steps, len(obs)))
+    for k in range(steps):
+        mean, _ = expert.action_distribution(obs)
+        obs, reward, *_ = base.step(np.clip(mean, low, high).astype(env.action_space.dtype))
+        rewards[k], observations[k] = reward, obs
+    return rewards, observations
+
+
+def discounted_sum(rewards: np.ndarray, gamma: float) -> float:
+    """``sum_k gamma^k r_k``."""
+    return float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards))))
+
+
+def oracle_values(episode: Episode, steps: np.ndarray, gamma: float, env=None, expert=None) -> np.ndarray:
+    """``V(s_t)`` at each ``t`` in ``steps`` (``0 <= t <= T``): the noise-free expert's discounted return from ``s_t`` to step ``T``.
+
+    The episode is re-simulated once from its job (reset, then its executed
+    actions, each observation checked against the stored one); at every wanted
+    step the simulator is saved, the expert rolled out, and the state restored
+    before the replay goes on. ``V(s_T) = 0``.
+    """
+    from labcore.envs import make_env_from_spec
+    from labcore.policies import scripted_policy
+    from labcore.replay import replay_states
+
+    steps = np.asarray(steps, dtype=int)
+    T = len(episode)
+    if steps.ndim != 1 or np.any(steps < 0) or np.any(steps > T):
+        raise ValueError(f"steps must be a 1-d array of integers in 0..{T}; got {steps}.")
+    env = env if env is not None else make_env_from_spec(episode.job.env)
+    expert = expert if expert is not None else scripted_policy(episode.job.env.env_id, 0.0)
+    wanted = set(int(t) for t in steps)
+    values: dict[int, float] = {T: 0.0}
+    for t in replay_states(episode, env):
+        if t in wanted and t < T:
+            snapshot = SimulatorSnapshot.capture(env)
+            rewards, _ = expert_rollout(env, episode.observations[t], expert, T - t)
+            values[t] = discounted_sum(rewards, gamma)
+            snapshot.restore(env)
+    return np.array([values[int(t)] for t in steps])
+
+
+def regret_score(rewards: np.ndarray, value_first: np.ndarray, value_last: np.ndarray, gamma: float) -> np.ndarray:
+    """``sum_{t<L} gamma^t r_t + gamma^L V(s_L) - V(s_0)`` per segment: ``rewards [S, L]``, values ``[S]`` -> ``[S]``.
+
+    The discounted advantage sum of the segment's actions under the oracle's
+    value (0 when the segment's actions are exactly as good as the oracle's).
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if rewards.ndim != 2:
+        raise ValueError(f"rewards must be [segments, steps]; got shape {rewards.shape}.")
+    L = rewards.shape[1]
+    return rewards @ (gamma ** np.arange(L)) + gamma**L * np.asarray(value_last, float) - np.asarray(value_first, float)
+
+
+def restore_check(env_id: str, at_steps: tuple[int, ...] = (10, 40, 90), continuation: int = 60, epsilon: float = 0.4, seed: int = 0) -> float:
+    """Largest difference between two expert continuations from the same saved state (0.0 when the restore is exact).
+
+    A noisy episode of the bounded mixture policy is played; at each step in
+    ``at_steps`` the state is saved, the expert continues for ``continuation``
+    steps, the state is restored and the expert continues again.
+    """
+    from labcore.envs import make_env
+    from labcore.policies import mixture_policy, sample_action, scripted_policy
+
+    env = make_env(env_id, goal=seed % 50, benchmark_seed=1000 + seed, max_episode_steps=max(at_steps) + 1)
+    noisy, expert = mixture_policy(env_id, epsilon), scripted_policy(env_id, 0.0)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    worst = 0.0
+    for t in range(max(at_steps) + 1):
+        if t in at_steps:
+            snapshot = SimulatorSnapshot.capture(env)
+            first = expert_rollout(env, obs, expert, continuation)
+            snapshot.restore(env)
+            again = expert_rollout(env, obs, expert, continuation)
+            snapshot.restore(env)
+            worst = max(worst, float(np.max(np.abs(first[0] - again[0]))), float(np.max(np.abs(first[1] - again[1]))))
+        obs, *_ = env.step(sample_action(noisy, obs, rng, low, high).executed.astype(env.action_space.dtype))
+    return worst

@@ -1,0 +1,372 @@
+"""PPL versus CPL the way the papers ran it: bounded behaviour policies, regret labels, CPL-style training (notebook 04).
+
+    python -m labcore reproduce ppl-study --profile paper --out assets/results/ppl-study_paper.json
+
+The study is a grid of **cells** ``(task, dataset, method, training seed)``.
+Each cell's result is written atomically as its own small JSON file under
+``CELL_DIR`` (committed as soon as it exists); a run skips every cell whose
+file is there with the same protocol, so the paper profile can be completed
+over several sittings and machines, and the study file is a deterministic
+merge of the cell files that names any cell still missing.
+
+The stages, each a function the notebook calls on its own:
+
+1. :func:`behaviour_specs`: the bounded uniform-mixture behaviour policies
+   (:class:`labcore.policies.UniformMixtureScriptedPolicy`) at the ``eps``
+   that gives about 50% and 20% success, from the committed calibration files
+   ``assets/results/mixture_calibration_<task>.json``;
+2. :func:`collect_dataset`: homogeneous (the 50% policy) or heterogeneous
+   (episodes alternating between the 20% and the 50% policy) episodes, from
+   benchmark seeds 1000 and up;
+3. :func:`label_pool`: 64-step segments on a 16-step grid, labelled by the
+   oracle regret score of :mod:`labcore.oracle` (or, for the contrast, by raw
+   return), with the data statistics;
+4. :func:`train_reference`: label-free BC on every episode (maximum likelihood
+   of the squashed-Gaussian policy at the executed actions), the start of
+   every method;
+5. :func:`train_method`: one method (:mod:`labcore.segment_training`, or
+   :mod:`labcore.piql`) with a success curve;
+6. :func:`final_evaluation`: deterministic actions on evaluation benchmark
+   seeds 0, 1, ... (disjoint from the data's goals), Wilson intervals.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from labcore.atomic import write_json_atomic
+from labcore.bc import BCConfig, train_bc
+from labcore.calibration import MIXTURE_STD, behaviour_spec
+from labcore.models import save_policy
+from labcore.oracle import restore_check
+from labcore.paths import RESULTS_DIR
+from labcore.profiles import PROFILES
+from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
+from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
+from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
+from labcore.training import EpisodeTensors
+
+PPL_TASKS: tuple[str, ...] = ("bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3")
+"""The six Meta-World tasks of the PPL paper's offline study."""
+DATASETS: tuple[str, ...] = ("homogeneous", "heterogeneous")
+METHODS: tuple[str, ...] = ("bc", "cpl", "ppl", "ppl_deterministic", "cpl_bc", "ppl_bc", "dpo", "piql")
+"""BC (the common start), CPL, PPL and its label-free ablation first (the comparison the study is about), then
+CPL+BC, PPL+BC, DPO and the two-stage P-IQL."""
+RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
+"""CPL and PPL trained on raw segment-return labels: the contrast that shows why the theory needs regret."""
+CELL_DIR = RESULTS_DIR / "ppl_study"
+PROTOCOL_VERSION = 1
+"""Bumped whenever a change makes earlier cell files incomparable."""
+
+
+@dataclass(frozen=True)
+class StudyScale:
+    """Sizes of one profile of the study."""
+
+    tasks: tuple[str, ...]
+    """Meta-World tasks (each needs a committed mixture calibration)."""
+    episodes: int
+    """Episodes per dataset."""
+    segments_per_episode: int
+    """Segments kept per episode (of its grid starts), so the pool holds about ``episodes`` times this."""
+    bc_epochs: int
+    """Epochs of the label-free BC start."""
+    steps: int
+    """Preference updates per method."""
+    eval_every: int
+    """Updates between points of the success curve."""
+    curve_goals: int
+    """Goals of evaluation seed 0 behind each point of the curve."""
+    eval_seeds: int
+    """Evaluation benchmark seeds (50 goals each) for the final number."""
+    seeds: int
+    """Training seeds per cell."""
+    methods: tuple[str, ...] = METHODS
+    """Which methods to run."""
+    contrast_tasks: tuple[str, ...] = ("bin-picking-v3", "door-open-v3")
+    """Tasks that also get the return-label contrast."""
+    feedback: str = "dense"
+    """``dense`` or ``sparse`` (see :mod:`labcore.segment_data`)."""
+    segment_length: int = 64
+    """Steps per segment (the CPL paper's)."""
+    stride: int = 16
+    """Grid of segment starts."""
+    max_episode_steps: int = 150
+    """Episode length of data and evaluation."""
+    gamma: float = 0.99
+    """Discount of the regret labels and of PPL."""
+    policy: str = "truncated"
+    """The learned policy class: ``truncated`` (a Gaussian truncated to the box) or ``squashed`` (``tanh`` of a Gaussian); see :mod:`labcore.models`."""
+
+
+SCALES = {
+    "smoke": StudyScale(tasks=("bin-picking-v3",), episodes=8, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
+                        eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=()),
+    "lab": StudyScale(tasks=("bin-picking-v3",), episodes=150, segments_per_episode=6, bc_epochs=30, steps=1000, eval_every=250, curve_goals=20,
+                      eval_seeds=1, seeds=1, methods=("bc", "cpl", "cpl_bc", "ppl", "ppl_deterministic"), contrast_tasks=("bin-picking-v3",)),
+    "paper": StudyScale(tasks=PPL_TASKS, episodes=400, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500, curve_goals=25,
+                        eval_seeds=2, seeds=3),
+}
+
+
+def behaviour_levels(task: str) -> dict[str, float]:
+    """The calibrated ``eps`` for 50% and 20% success, from ``assets/results/mixture_calibration_<task>.json``."""
+    path = RESULTS_DIR / f"mixture_calibration_{task}.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no mixture calibration for {task} at {path.relative_to(RESULTS_DIR.parent.parent)}; make it with "
+            f"`python -m labcore calibrate --family mixture --env metaworld/{task} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
+            f"--out assets/results/mixture_calibration_{task}.json`."
+        )
+    record = json.loads(path.read_text())
+    if record.get("family") != "mixture":
+        raise ValueError(f"{path.name} is not a mixture calibration (family {record.get('family')!r}).")
+    return {"0.5": float(record["targets"]["0.5"]), "0.2": float(record["targets"]["0.2"])}
+
+
+def behaviour_specs(task: str, dataset: str) -> list[PolicySpec]:
+    """The behaviour policies of ``dataset``: the 50% one, or the 20% and the 50% ones (episodes alternate between them)."""
+    levels = behaviour_levels(task)
+    if dataset == "homogeneous":
+        return [behaviour_spec("mixture", levels["0.5"])]
+    if dataset == "heterogeneous":
+        return [behaviour_spec("mixture", levels["0.2"]), behaviour_spec("mixture", levels["0.5"])]
+    raise ValueError(f"dataset must be one of {DATASETS}; got {dataset!r}.")
+
+
+def collect_dataset(task: str, dataset: str, scale: StudyScale, seed: int = 0, workers: int | None = None, progress: bool = True):
+    """The episodes of one dataset (ids set to their position); the heterogeneous one alternates its two policies."""
+    specs = behaviour_specs(task, dataset)
+    indices = [k % len(specs) for k in range(scale.episodes)]
+    offset = 0 if dataset == "homogeneous" else 1  # distinct episode seeds for the two datasets
+    jobs = collection_jobs(f"metaworld/{task}", scale.episodes, seed + offset, policy_indices=indices, max_episode_steps=scale.max_episode_steps)
+    episodes = run_jobs(jobs, specs, workers, f"{task} {dataset} data", progress)
+    for i, ep in enumerate(episodes):
+        ep.episode_id = i
+    return episodes
+
+
+def label_pool(episodes, scale: StudyScale, seed: int = 0, workers: int | None = None, progress: bool = True):
+    """The regret-labelled pool, the return-labelled pool (same segments) and the data statistics."""
+    rng = np.random.default_rng([seed, 3])
+    pool = grid_segments(episodes, scale.segment_length, scale.stride, scale.segments_per_episode, rng)
+    clock = time.perf_counter()
+    scores, info = regret_scores(episodes, pool, scale.gamma, workers, progress)
+    label_s = time.perf_counter() - clock
+    regret_pool = pool.with_scores(scores)
+    quality = action_quality(episodes, pool)
+    policies = sorted({ep.policy_id for ep in episodes})
+    actions = np.concatenate([ep.actions for ep in episodes])
+    stats = {
+        "episodes": len(episodes), "segments": len(pool),
+        "success_rate": float(np.mean([ep.succeeded for ep in episodes])),
+        "success_by_policy": {p: float(np.mean([ep.succeeded for ep in episodes if ep.policy_id == p])) for p in policies},
+        "share_actions_at_limits": float(np.mean(np.abs(actions) > 0.99)),
+        "label_agreement_with_action_quality": {"regret": label_agreement(scores, quality, np.random.default_rng([seed, 5])),
+                                                "return": label_agreement(pool.score, quality, np.random.default_rng([seed, 5]))},
+        "label_correlation_with_start": {"regret": float(np.corrcoef(scores, pool.start)[0, 1]),
+                                         "return": float(np.corrcoef(pool.score, pool.start)[0, 1])},
+        "regret_ties": float(np.mean(np.diff(np.sort(scores)) == 0)),
+        "oracle_expert_steps": info["expert_steps"], "oracle_s": label_s,
+    }
+    return regret_pool, pool, stats
+
+
+def train_reference(episodes, scale: StudyScale, seed: int, progress: bool = True):
+    """Label-free BC: the bounded policy fitted by maximum likelihood to every executed action (learned log std)."""
+    if scale.policy not in ("truncated", "squashed"):
+        raise ValueError(f"policy must be 'truncated' or 'squashed'; got {scale.policy!r}.")
+    config = BCConfig(epochs=scale.bc_epochs, seed=seed, successful_only=False, target="executed_action",
+                      squash=scale.policy == "squashed", truncate=scale.policy == "truncated", learn_log_std=True)
+    policy, _ = train_bc(episodes, config, progress)
+    return policy
+
+
+def method_config(method: str, scale: StudyScale, seed: int) -> SegmentTrainingConfig:
+    """The training settings of a segment method (``cpl_return``/``ppl_return`` use CPL's/PPL's)."""
+    base = method.replace("_return", "")
+    return SegmentTrainingConfig(**{**METHOD_DEFAULTS[base], "steps": scale.steps, "eval_every": scale.eval_every, "feedback": scale.feedback,
+                                    "gamma": scale.gamma, "seed": seed})
+
+
+def evaluator(task: str, goals: int, seeds: int = 1, workers: int | None = None, max_episode_steps: int = 150):
+    """``policy -> success rate`` under the lab's protocol (deterministic actions, benchmark seeds 0..seeds-1)."""
+    def run(policy) -> float:
+        return evaluate_policy(policy, task, goals, seeds, workers, max_episode_steps).success_rate
+    return run
+
+
+def evaluate_policy(policy, task: str, goals: int, seeds: int, workers: int | None = None, max_episode_steps: int = 150):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_policy(policy, Path(tmp) / "policy.pt")
+        return evaluate(f"metaworld/{task}", PolicySpec("checkpoint", None, str(path)), n_seeds=seeds, n_goals=goals, workers=workers,
+                        max_episode_steps=max_episode_steps, progress=False)
+
+
+def train_method(method: str, reference, episodes, data: EpisodeTensors, regret_pool, return_pool, scale: StudyScale, seed: int,
+                 task: str, workers: int | None = None, progress: bool = True):
+    """Fine-tune ``reference`` with ``method``; returns ``(policy, history, extra)``."""
+    curve = evaluator(task, scale.curve_goals, 1, workers, scale.max_episode_steps)
+    if method == "piql":
+        from labcore.piql import PIQLConfig, train_piql
+
+        cfg = PIQLConfig(reward_steps=max(1, scale.steps // 2), steps=scale.steps, eval_every=scale.eval_every, feedback=scale.feedback,
+                         gamma=scale.gamma, seed=seed)
+        result = train_piql(reference, episodes, data, regret_pool, cfg, evaluate_fn=curve, progress=progress)
+        return result.policy, result.history, {"parameter_counts": result.config["parameter_counts"]}
+    pool = return_pool if method.endswith("_return") else regret_pool
+    result = train_on_segments(reference, data, pool, method_config(method, scale, seed), evaluate_fn=curve, progress=progress)
+    return result.policy, result.history, {}
+
+
+def protocol(scale: StudyScale, task: str, dataset: str, method: str) -> dict:
+    """What a cell's result depends on (its file is reused only if this matches)."""
+    settings = {} if method in ("bc", "piql") else asdict(method_config(method, scale, 0))
+    settings.pop("seed", None)
+    return {"version": PROTOCOL_VERSION, "scale": asdict(replace(scale, tasks=(task,), methods=(method,), seeds=0)),
+            "behaviour_levels": behaviour_levels(task), "mixture_std": MIXTURE_STD, "dataset": dataset, "settings": settings}
+
+
+def protocol_hash(p: dict) -> str:
+    return hashlib.sha256(json.dumps(p, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def cell_path(profile: str, task: str, dataset: str, method: str, seed: int, cell_dir: Path = CELL_DIR) -> Path:
+    return Path(cell_dir) / profile / f"{task}__{dataset}__{method}__seed{seed}.json"
+
+
+def read_cell(path: Path, expected_hash: str) -> dict | None:
+    """A finished cell with the expected protocol, or ``None`` (missing, damaged or stale files are recomputed)."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return record if record.get("protocol_hash") == expected_hash and "success_rate" in record else None
+
+
+def planned_cells(scale: StudyScale, tasks=None) -> list[tuple[str, str, str, int]]:
+    """Every cell ``(task, dataset, method, seed)``, in the order a run works through them: task by task,
+    then training seed by seed, so that an interrupted run already holds complete comparisons."""
+    tasks = tuple(tasks) if tasks else scale.tasks
+    cells = []
+    for task in tasks:
+        methods = scale.methods + (RETURN_CONTRASTS if task in scale.contrast_tasks else ())
+        for seed in range(scale.seeds):
+            for dataset in DATASETS:
+                for method in methods:
+                    cells.append((task, dataset, method, seed))
+    return cells
+
+
+@dataclass
+class PreparedDataset:
+    """What every cell of one (task, dataset) shares: episodes, tensors, the two pools, statistics, BC per seed."""
+
+    episodes: list
+    data: EpisodeTensors
+    regret_pool: object
+    return_pool: object
+    stats: dict
+    references: dict
+
+
+def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progress: bool) -> PreparedDataset:
+    """Collect and label one dataset (the same for every training seed), with the oracle's restore check."""
+    clock = time.perf_counter()
+    print(f"== {task} / {dataset}: collecting {scale.episodes} episodes and labelling their segments", flush=True)
+    episodes = collect_dataset(task, dataset, scale, 0, workers, progress)
+    collect_s = time.perf_counter() - clock
+    regret_pool, return_pool, stats = label_pool(episodes, scale, 0, workers, progress)
+    stats["collect_s"] = collect_s
+    stats["restore_check_max_abs_diff"] = restore_check(f"metaworld/{task}")
+    return PreparedDataset(episodes, EpisodeTensors.from_episodes(episodes), regret_pool, return_pool, stats, {})
+
+
+def run_study(profile: str, tasks=None, workers: int | None = None, progress: bool = True, cell_dir: Path = CELL_DIR,
+              max_cells: int | None = None, scale: StudyScale | None = None) -> dict:
+    """Run every missing cell of the profile (at most ``max_cells``), then merge all cell files into the study record."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
+    scale = scale or SCALES[profile]
+    cells = planned_cells(scale, tasks)
+    for task in {c[0] for c in cells}:
+        behaviour_levels(task)  # fail before any work if a calibration is missing
+    todo = [c for c in cells if read_cell(cell_path(profile, *c, cell_dir), protocol_hash(protocol(scale, c[0], c[1], c[2]))) is None]
+    print(f"ppl-study ({profile}): {len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run"
+          + (f" (at most {max_cells} now)" if max_cells is not None else ""), flush=True)
+    if max_cells is not None:
+        todo = todo[:max_cells]
+    prepared: dict[tuple[str, str], PreparedDataset] = {}
+    for task, dataset, method, seed in todo:
+        if (task, dataset) not in prepared:
+            prepared[(task, dataset)] = prepare_dataset(task, dataset, scale, workers, progress)
+        run_cell(profile, task, dataset, method, seed, prepared[(task, dataset)], scale, workers, progress, cell_dir)
+    return merge_cells(profile, scale, tasks, cell_dir)
+
+
+def run_cell(profile: str, task: str, dataset: str, method: str, seed: int, prep: PreparedDataset, scale: StudyScale, workers,
+             progress: bool, cell_dir: Path) -> dict:
+    """Train (BC once per seed), evaluate and write one cell's file."""
+    if seed not in prep.references:
+        t0 = time.perf_counter()
+        prep.references[seed] = (train_reference(prep.episodes, scale, seed, progress), time.perf_counter() - t0)
+    reference, bc_s = prep.references[seed]
+    t0 = time.perf_counter()
+    if method == "bc":
+        policy, history, extra = reference, [], {}
+    else:
+        policy, history, extra = train_method(method, reference, prep.episodes, prep.data, prep.regret_pool, prep.return_pool, scale, seed,
+                                              task, workers, progress)
+    train_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ev = evaluate_policy(policy, task, 50, scale.eval_seeds, workers, scale.max_episode_steps)
+    eval_s = time.perf_counter() - t0
+    record = {"task": task, "dataset": dataset, "method": method, "seed": seed, "profile": profile,
+              "protocol_hash": protocol_hash(protocol(scale, task, dataset, method)), "protocol": protocol(scale, task, dataset, method),
+              "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history, "data": prep.stats, **extra,
+              "timings_s": {"bc": bc_s, "train": train_s, "evaluate": eval_s}}
+    write_json_atomic(cell_path(profile, task, dataset, method, seed, cell_dir), record)
+    print(f"   {task} / {dataset} / {method} / seed {seed}: success {ev.success_rate:.1%} over {ev.episodes} episodes "
+          f"(train {train_s:.0f} s, evaluate {eval_s:.0f} s)", flush=True)
+    return record
+
+
+def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CELL_DIR) -> dict:
+    """The study record from the cell files: per task, dataset and method the pooled success with its Wilson interval.
+
+    Cells without a (current) file are listed under ``missing_cells``, never silently left out.
+    """
+    cells = planned_cells(scale, tasks)
+    results: dict = {}
+    missing = []
+    for task, dataset, method, seed in cells:
+        record = read_cell(cell_path(profile, task, dataset, method, seed, cell_dir), protocol_hash(protocol(scale, task, dataset, method)))
+        if record is None:
+            missing.append(f"{task}/{dataset}/{method}/seed{seed}")
+            continue
+        entry = results.setdefault(task, {}).setdefault(dataset, {"data": record["data"], "methods": {}})["methods"].setdefault(method, {"per_seed": []})
+        entry["per_seed"].append({k: record[k] for k in ("seed", "success_rate", "ci95", "episodes", "successes", "timings_s", "curve")})
+        if "parameter_counts" in record:
+            entry["parameter_counts"] = record["parameter_counts"]
+    for task in results.values():
+        for cell in task.values():
+            for entry in cell["methods"].values():
+                s, n = sum(r["successes"] for r in entry["per_seed"]), sum(r["episodes"] for r in entry["per_seed"])
+                entry.update(success_rate=s / n, ci95=list(wilson_interval(s, n)), episodes=n)
+    return {"experiment": "ppl-study", "profile": profile, "scale": asdict(scale), "method_settings": METHOD_DEFAULTS,
+            "labels": "oracle regret (scripted expert's value by state restore); return labels for the *_return contrasts",
+            "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}
+
+
+def difference_interval(a: dict, b: dict, z: float = 1.96) -> tuple[float, float, float]:
+    """``p_a - p_b`` of two pooled entries with a normal-approximation interval: ``(difference, low, high)``."""
+    pa, pb = a["success_rate"], b["success_rate"]
+    se = float(np.sqrt(pa * (1 - pa) / a["episodes"] + pb * (1 - pb) / b["episodes"]))
+    return pa - pb, pa - pb - z * se, pa - pb + z * se

@@ -1,0 +1,251 @@
+"""Offline preference fine-tuning on a segment pool, the way the CPL code trains (notebook 04).
+
+Where :mod:`labcore.training` trains on fixed, oriented episode pairs by
+epochs (the source report's DPO), this loop follows the official CPL code:
+updates counted in steps, batches of segment pairs from the dense or sparse
+feedback of :mod:`labcore.segment_data` with soft targets (ties 0.5), Adam
+with a linear warm-up, and periodic evaluation of the deterministic policy
+(a success curve, not one final number). Every method scores both segments of
+a pair and goes through :func:`labcore.objectives.biased_preference_loss`:
+
+===================  =================================================================  ====  ===========
+method               segment score ``S(sigma)``                                         bias  BC term
+===================  =================================================================  ====  ===========
+``cpl``              ``alpha sum_t log pi(a_t|s_t)``                                     0.5   --
+``cpl_bc``           the same                                                            1     both sides
+``ppl``              ``sum_t gamma^t alpha [log pi(a_t|s_t) - sum_k gamma^k KL_{t+k}]``   0.5   --
+``ppl_bc``           the same                                                            1     both sides
+``ppl_deterministic`` PPL's score with the label replaced by a Dirac at each action       0.5   --
+``dpo``              ``beta (mean_t log pi - mean_t log pi_ref)``                         1     --
+===================  =================================================================  ====  ===========
+
+Log-probabilities are the exact densities of the **executed** actions under
+a bounded policy (:class:`labcore.models.BoundedGaussianMLPPolicy`: truncated
+to the action box, or squashed by ``tanh``), the same convention as the
+behaviour policies' labels. PPL's KL of the
+behaviour policy ``mu_sigma`` from ``pi`` at a step is the one-sample estimate
+``log mu_sigma(a) - log pi(a)`` at the recorded action (unbiased; the mixture
+behaviour policies have no closed-form KL to the learned policy); the
+deterministic ablation assumes ``mu_sigma`` is a Dirac at ``a``, whose
+(infinite) log-density is the same for every segment and drops out, leaving
+``-log pi(a)``. The policy's log std stays as BC left it.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from labcore import objectives as obj
+from labcore.allocator import keep_freed_memory
+from labcore.models import GaussianMLPPolicy
+from labcore.segment_data import SegmentPool, dense_batch, sparse_comparisons
+from labcore.training import EpisodeTensors, TrainingResult, gather_windows
+
+SEGMENT_METHODS: tuple[str, ...] = ("cpl", "cpl_bc", "ppl", "ppl_bc", "ppl_deterministic", "dpo")
+FEEDBACK: tuple[str, ...] = ("dense", "sparse")
+
+
+@dataclass(frozen=True)
+class SegmentTrainingConfig:
+    """Settings of :func:`train_on_segments` (defaults: CPL as released, shortened)."""
+
+    method: str = "cpl"
+    """One of ``SEGMENT_METHODS``."""
+    alpha: float = 0.1
+    """CPL / PPL temperature."""
+    contrastive_bias: float = 0.5
+    """The conservative bias in (0, 1] of :func:`labcore.objectives.biased_preference_loss` (1: plain Bradley-Terry)."""
+    bc_weight: float = 0.0
+    """Weight of the BC term over both segments (CPL+BC, PPL+BC: 1)."""
+    gamma: float = 0.99
+    """PPL discount."""
+    horizon: int = 1
+    """PPL look-ahead ``L`` inside the segment."""
+    beta: float = 0.01
+    """DPO temperature."""
+    feedback: str = "dense"
+    """``dense`` (re-pair every batch) or ``sparse`` (fixed comparisons)."""
+    comparisons: int = 10_000
+    """Number of fixed comparisons in the sparse setting."""
+    steps: int = 2000
+    """Gradient updates."""
+    batch_size: int = 96
+    """Pairs per update (the CPL code: 96)."""
+    lr: float = 1e-4
+    """Adam learning rate after warm-up."""
+    warmup_steps: int = 200
+    """Linear warm-up of the learning rate from 0."""
+    lr_decay: str = "cosine"
+    """After the warm-up: ``cosine`` (to 0 at the last update, so the final policy is a settled one) or ``constant`` (the CPL code)."""
+    grad_clip: float = 0.0
+    """Gradient-norm clip (0: none, as in the CPL code)."""
+    eval_every: int = 0
+    """Evaluate the deterministic policy every this many updates (0: only at the end, if ``evaluate_fn`` is given)."""
+    seed: int = 0
+    """Seeds the batches and the sparse comparisons."""
+
+    def __post_init__(self) -> None:
+        if self.method not in SEGMENT_METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose from {', '.join(SEGMENT_METHODS)}.")
+        if self.feedback not in FEEDBACK:
+            raise ValueError(f"feedback must be 'dense' or 'sparse'; got {self.feedback!r}.")
+        if not (0 < self.contrastive_bias <= 1):
+            raise ValueError(f"contrastive_bias must lie in (0, 1]; got {self.contrastive_bias}.")
+        if self.lr_decay not in ("cosine", "constant"):
+            raise ValueError(f"lr_decay must be 'cosine' or 'constant'; got {self.lr_decay!r}.")
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be at least 1.")
+
+
+METHOD_DEFAULTS: dict[str, dict] = {
+    "cpl": dict(method="cpl", alpha=0.1, contrastive_bias=0.5),
+    "cpl_bc": dict(method="cpl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0),
+    "ppl": dict(method="ppl", alpha=0.1, contrastive_bias=0.5, gamma=0.99, horizon=1),
+    "ppl_bc": dict(method="ppl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0, gamma=0.99, horizon=1),
+    "ppl_deterministic": dict(method="ppl_deterministic", alpha=0.1, contrastive_bias=0.5, gamma=0.99, horizon=1),
+    "dpo": dict(method="dpo", beta=0.01, contrastive_bias=1.0),
+}
+"""CPL and CPL+BC as the official configs set them (alpha 0.1; bias 0.5, or bias 1 with a BC term over both
+segments); PPL and PPL+BC with the same alpha, bias and BC term, so that only the score differs; DPO as in
+notebook 03."""
+
+
+def learning_rate_factor(step: int, cfg: SegmentTrainingConfig) -> float:
+    """Multiplier of ``cfg.lr`` at update ``step`` (0-based): linear warm-up, then constant or cosine to 0."""
+    warmup = max(1, cfg.warmup_steps)
+    if step < warmup:
+        return (step + 1) / warmup
+    if cfg.lr_decay == "constant":
+        return 1.0
+    progress = (step - warmup) / max(1, cfg.steps - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def segment_scores(
+    policy: GaussianMLPPolicy, data: EpisodeTensors, episodes: torch.Tensor, start: torch.Tensor, length: int,
+    cfg: SegmentTrainingConfig, ref_logp: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scores ``S [b]`` and per-step log-probs ``[b, length]`` of segments ``(episodes[b], start[b])``."""
+    obs = gather_windows(data.obs, episodes, start, length)
+    actions = gather_windows(data.actions, episodes, start, length)
+    logp = policy.log_prob(obs, actions)
+    m = cfg.method
+    if m in ("cpl", "cpl_bc"):
+        return cfg.alpha * logp.sum(-1), logp
+    if m == "dpo":
+        ref = gather_windows(ref_logp, episodes, start, length)
+        return cfg.beta * (logp.mean(-1) - ref.mean(-1)), logp
+    if m in ("ppl", "ppl_bc"):
+        kl = obj.kl_one_sample(gather_windows(data.behaviour_log_prob, episodes, start, length), logp)
+    else:  # ppl_deterministic: a Dirac label at each action, whose constant log-density drops out
+        kl = -logp
+    return obj.ppl_score(logp, kl, cfg.alpha, cfg.gamma, cfg.horizon), logp
+
+
+def pair_batch_loss(policy, data, pool: SegmentPool, a: np.ndarray, b: np.ndarray, y: np.ndarray, cfg: SegmentTrainingConfig,
+                    ref_logp: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Loss ``[b]`` and diagnostics of the pairs ``(a, b)`` of pool segments with targets ``y``."""
+    n = len(a)
+    both = np.concatenate([a, b])
+    episodes = torch.as_tensor(pool.episode[both], dtype=torch.long)
+    start = torch.as_tensor(pool.start[both], dtype=torch.long)
+    scores, logp = segment_scores(policy, data, episodes, start, pool.length, cfg, ref_logp)
+    s_a, s_b, lp_a, lp_b = scores[:n], scores[n:], logp[:n], logp[n:]
+    target = torch.as_tensor(y, dtype=scores.dtype)
+    loss = obj.biased_preference_loss(s_a, s_b, target, cfg.contrastive_bias)
+    if cfg.bc_weight:
+        loss = loss + cfg.bc_weight * obj.segment_nll(lp_a, lp_b)
+    with torch.no_grad():
+        strict = target != 0.5
+        correct = ((s_a > s_b) == (target > 0.5)).float()
+        chosen = torch.where(target > 0.5, lp_a.mean(-1), lp_b.mean(-1))
+    return {"loss": loss, "correct": correct, "strict": strict.float(), "logp_chosen": chosen}
+
+
+def train_on_segments(
+    start_policy: GaussianMLPPolicy, data: EpisodeTensors, pool: SegmentPool, cfg: SegmentTrainingConfig,
+    evaluate_fn: Callable[[GaussianMLPPolicy], float] | None = None, progress: bool = True,
+) -> TrainingResult:
+    """Fine-tune a copy of ``start_policy`` (also DPO's frozen reference) for ``cfg.steps`` updates.
+
+    The history holds, every ``eval_every`` updates (and after the last), the
+    mean loss, preference accuracy on strict pairs and chosen log-probability
+    since the previous record, and ``success_rate`` when ``evaluate_fn`` is given.
+    """
+    from tqdm.auto import tqdm
+
+    if data.behaviour_log_prob is None and cfg.method in ("ppl", "ppl_bc"):
+        raise ValueError("PPL needs the behaviour policies' log-densities (EpisodeTensors.behaviour_log_prob).")
+    keep_freed_memory()
+    torch.manual_seed(cfg.seed)
+    policy = copy.deepcopy(start_policy).train()
+    policy.log_std.requires_grad_(False)  # the std stays as BC left it
+    ref_logp = None
+    if cfg.method == "dpo":
+        with torch.no_grad():
+            ref_logp = torch.cat([start_policy.log_prob(o, a) for o, a in zip(data.obs.split(64), data.actions.split(64))])
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimiser = torch.optim.Adam(params, lr=cfg.lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, functools.partial(learning_rate_factor, cfg=cfg))
+    rng = np.random.default_rng([cfg.seed, 7])
+    if cfg.feedback == "sparse":
+        fixed = sparse_comparisons(pool, cfg.comparisons, rng)
+        batches_per_epoch = math.ceil(len(fixed[0]) / cfg.batch_size)
+    else:
+        batches_per_epoch = math.ceil(len(pool) / cfg.batch_size)
+    result = TrainingResult(policy=policy, config=asdict(cfg))
+    sums = {"loss": 0.0, "correct": 0.0, "strict": 0.0, "logp_chosen": 0.0, "pairs": 0}
+    eval_every = cfg.eval_every or cfg.steps
+
+    def record(step: int) -> None:
+        pairs = max(1, sums["pairs"])
+        entry = {"step": step, "loss": sums["loss"] / pairs, "accuracy": sums["correct"] / max(1.0, sums["strict"]),
+                 "logp_chosen": sums["logp_chosen"] / pairs}
+        if evaluate_fn is not None:
+            policy.eval()
+            entry["success_rate"] = float(evaluate_fn(policy))
+            policy.train()
+        result.history.append(entry)
+        for k in sums:
+            sums[k] = 0 if k == "pairs" else 0.0
+
+    if evaluate_fn is not None and cfg.eval_every:
+        policy.eval()
+        result.history.append({"step": 0, "success_rate": float(evaluate_fn(policy))})
+        policy.train()
+    order, cursor = None, batches_per_epoch
+    bar = tqdm(range(1, cfg.steps + 1), desc=cfg.method, disable=not progress, mininterval=1.0)
+    for step in bar:
+        if cursor == batches_per_epoch:  # a new pass: reshuffle
+            order, cursor = rng.permutation(len(fixed[0]) if cfg.feedback == "sparse" else len(pool)), 0
+        rows = order[cursor * cfg.batch_size:(cursor + 1) * cfg.batch_size]
+        cursor += 1
+        if cfg.feedback == "sparse":
+            a, b, y = fixed[0][rows], fixed[1][rows], fixed[2][rows]
+        else:
+            a, b, y = dense_batch(pool, rows, rng)
+        out = pair_batch_loss(policy, data, pool, a, b, y, cfg, ref_logp)
+        loss = out["loss"].mean()
+        optimiser.zero_grad()
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        optimiser.step()
+        schedule.step()
+        sums["loss"] += float(out["loss"].detach().sum())
+        sums["correct"] += float((out["correct"] * out["strict"]).sum())
+        sums["strict"] += float(out["strict"].sum())
+        sums["logp_chosen"] += float(out["logp_chosen"].sum())
+        sums["pairs"] += len(a)
+        if step % eval_every == 0 or step == cfg.steps:
+            record(step)
+            bar.set_postfix(loss=f"{result.history[-1]['loss']:.3f}", **({"success": f"{result.history[-1]['success_rate']:.0%}"} if evaluate_fn else {}))
+    policy.eval()
+    return result
