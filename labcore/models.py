@@ -122,7 +122,8 @@ class GaussianMLPPolicy(nn.Module):
     def log_prob_given_mean(self, mu: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``log N(a; mu, exp(log_std)^2)`` summed over actions, for a mean already computed (saves a forward pass).
 
-        Squashed: ``log N(atanh a; mu, s^2) - sum_i log(1 - a_i^2)``, with ``mu`` the pre-tanh mean.
+        Squashed: ``log N(atanh a; mu, s^2) - sum_i log(1 - a_i^2)``, with ``mu`` the pre-tanh mean;
+        truncated: the Gaussian around ``tanh(mu)`` divided by its mass inside the box (module docstring).
         """
         if self.config.squash:
             actions = actions.clamp(-ATANH_LIMIT, ATANH_LIMIT)
@@ -138,14 +139,9 @@ class GaussianMLPPolicy(nn.Module):
         z = (x - mu) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    def act_mean(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action: ``mu(s)``, or ``tanh(mu(s))`` when squashed."""
-        mu = self.mean(obs)
-        return torch.tanh(mu) if self.config.bounded else mu
-
     @torch.no_grad()
     def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Behaviour-policy interface (numpy in, numpy out) used by rollouts (unsquashed policies)."""
+        """Behaviour-policy interface (numpy in, numpy out) used by rollouts (unbounded policies)."""
         mu = self.mean(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
         return mu.numpy().astype(np.float64), torch.exp(self.log_std).expand_as(mu).numpy().astype(np.float64)
 
@@ -188,7 +184,7 @@ class BoundedGaussianMLPPolicy(GaussianMLPPolicy):
 
 
 def policy_from_config(config: GaussianMLPConfig) -> GaussianMLPPolicy:
-    """A fresh policy of the class the config describes (squashed or not)."""
+    """A fresh policy of the class the config describes (bounded or not)."""
     return BoundedGaussianMLPPolicy(config) if config.bounded else GaussianMLPPolicy(config)
 
 

@@ -14,11 +14,13 @@ Policies here are numpy-only; the learned torch policy lives in
 so the executed action *is* the sample and its density is exact; no clipping
 hides part of the distribution. They offer ``sample_bounded(obs, rng,
 deterministic)`` instead of a Gaussian, and :func:`sample_action` uses it when
-present. Two kinds:
+present. Their densities:
 
 * a **squashed Gaussian** ``a = tanh(u)``, ``u ~ N(m, s^2)``: density
   ``log p(a) = log N(atanh a; m, s^2) - sum_i log(1 - a_i^2)`` (change of
   variables);
+* a **truncated Gaussian** on the box: ``log N(a; m, s^2)`` minus the log of
+  its mass inside ``[-1, 1]^d`` (the learned policy of notebook 04);
 * the **uniform mixture** of the PPL study's behaviour policies: with
   probability ``eps`` a uniform action in ``[-1, 1]^d``, otherwise the squashed
   Gaussian around the expert's action, so

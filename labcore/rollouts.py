@@ -62,6 +62,9 @@ class PolicySpec:
             from labcore.models import load_policy
 
             policy = load_policy(self.checkpoint)
+            if self.noise_std is not None and policy.config.bounded:
+                raise ValueError(f"{self.checkpoint} is a bounded (squashed or truncated) policy: it samples with its own std; "
+                                 "leave out the noise setting.")
             return policy if self.noise_std is None else WithFixedStd(policy, self.noise_std)
         raise ValueError(f"unknown policy kind {self.kind!r}; use 'scripted', 'mixture' or 'checkpoint'.")
 
