@@ -23,7 +23,6 @@ and PPL train one (:func:`parameter_counts`).
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -230,8 +229,3 @@ def train_piql(
     actor.eval()
     return result
 
-
-def piql_steps_for(total_updates: int) -> tuple[int, int]:
-    """Split a budget of updates like the CPL code's P-IQL (reward model for the first tenth): ``(reward_steps, steps)``."""
-    reward_steps = max(1, math.ceil(total_updates / 10))
-    return reward_steps, total_updates

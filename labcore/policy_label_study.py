@@ -204,6 +204,7 @@ def evaluator(task: str, goals: int, seeds: int = 1, workers: int | None = None,
 
 
 def evaluate_policy(policy, task: str, goals: int, seeds: int, workers: int | None = None, max_episode_steps: int = 150):
+    """The lab's evaluation protocol for an in-memory policy (saved to a temporary checkpoint for the worker processes)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = save_policy(policy, Path(tmp) / "policy.pt")
         return evaluate(f"metaworld/{task}", PolicySpec("checkpoint", None, str(path)), n_seeds=seeds, n_goals=goals, workers=workers,
