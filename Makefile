@@ -1,6 +1,7 @@
 # Two entry points for a fresh machine with Python 3.11 and pip:
 #   make lab    installs the lab into .venv and opens JupyterLab on the notebooks
 #   make test   installs the lab into .venv and runs the whole test suite (smoke profile)
+#   make assignments  builds student notebooks and autograders from the lessons into assignments/ (offline)
 PYTHON ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,7 +9,7 @@ STAMP := $(VENV)/.installed
 # Headless rendering everywhere; the test suite runs the smoke profile, with viewers replaced by static previews.
 export MUJOCO_GL ?= egl
 
-.PHONY: install lab test clean
+.PHONY: install lab test assignments clean
 
 install: $(STAMP)
 
@@ -24,6 +25,9 @@ lab: install
 
 test: install
 	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest
+
+assignments: install
+	$(BIN)/python -m labcore assignments build --out assignments
 
 clean:
 	rm -rf $(VENV)

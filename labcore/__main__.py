@@ -1,8 +1,9 @@
-"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,record} ...``."""
+"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,record,assignments} ...``."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 from labcore.atomic import write_json_atomic
@@ -86,7 +87,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     elif args.experiment == "ppl-study":
         from labcore.policy_label_study import run_study
 
-        result = run_study(args.profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, max_cells=args.max_cells)
+        result = run_study(args.profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, max_cells=args.max_cells,
+                           methods=args.methods, training_seeds=args.training_seeds)
         print(f"{result['cells_done']} of {result['cells_planned']} cells done" + (f"; missing: {len(result['missing_cells'])}" if result["missing_cells"] else ""))
         result["total_s"] = sum(r["timings_s"]["train"] + r["timings_s"]["evaluate"] for t in result["tasks"].values() for c in t.values()
                                 for m in c["methods"].values() for r in m["per_seed"])
@@ -116,6 +118,32 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"  episode {i}: {len(r.episode)} steps, return {r.episode.rewards.sum():.1f}, success {r.episode.succeeded}")
     print(f"wrote {args.rrd} (open with: rerun {args.rrd})" + (f" and {args.html} (any browser, offline)" if args.html else ""))
     return 0
+
+
+def cmd_assignments(args: argparse.Namespace) -> int:
+    from labcore import assignments as asg
+
+    out_root = Path(args.out)
+    notebooks = [asg.resolve_notebook(n) for n in args.notebook] if args.notebook else asg.master_notebooks()
+    if args.action == "build":
+        for notebook in notebooks:
+            built = asg.build(notebook, out_root)
+            print(f"{notebook.stem}: student notebook {args.out}/{notebook.stem}/student/{notebook.name}, "
+                  f"autograder {args.out}/{notebook.stem}/autograder/{built.autograder.name}")
+        return 0
+    if args.action == "grade":
+        if len(notebooks) != 1 or not args.submissions:
+            raise ValueError("grade needs exactly one --notebook and at least one submission, e.g. "
+                             "python -m labcore assignments grade --notebook 01 --submissions submissions/*.ipynb --grades grades_01.csv")
+        asg.grade_submissions(notebooks[0], [Path(p) for p in args.submissions], Path(args.grades), out_root, args.timeout)
+        print(f"wrote {args.grades}")
+        return 0
+    failed = 0
+    for notebook in notebooks:
+        check = asg.two_way_check(notebook, out_root, args.timeout)
+        print(check.summary(), flush=True)
+        failed += bool(check.defects)
+    return 1 if failed else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -171,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd-dir", default=None, help="stream each method's training curves to Rerun recordings in this folder")
     p.add_argument("--policy-dir", default=None, help="keep every final policy as <dir>/<method>.pt (metaworld-dpo, robosuite-dpo)")
     p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now (the rest on a later run)")
+    p.add_argument("--methods", nargs="+", default=None, help="ppl-study: run only these methods' cells now")
+    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")
@@ -191,6 +221,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="benchmark seed of the goals (goal i of seed s) and the episodes' noise")
     p.add_argument("--max-steps", type=int, default=150)
     p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("assignments", help="graded assignments with Otter-Grader: build student versions, grade, check both ways")
+    p.add_argument("action", choices=["build", "grade", "check"],
+                   help="build: student notebooks and autograders into --out; grade: score submissions into a CSV; "
+                        "check: the solution earns full marks and the untouched student version none")
+    p.add_argument("--submissions", nargs="+", default=None, help="grade: the students' notebooks")
+    p.add_argument("--notebook", nargs="+", default=None, help="lessons by number or name (default: every lesson with questions)")
+    p.add_argument("--out", default="assignments", help="folder of the built assignments (default: assignments/)")
+    p.add_argument("--grades", default="grades.csv", help="grade: the CSV to write")
+    p.add_argument("--timeout", type=float, default=900, help="seconds one grading run may take")
+    p.set_defaults(func=cmd_assignments)
     return parser
 
 

@@ -77,7 +77,7 @@ def demonstration_arrays(
 
 def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: bool = True) -> tuple[GaussianMLPPolicy, list[float]]:
     """Fit a :class:`GaussianMLPPolicy` by MSE; returns the policy and the mean loss of each epoch."""
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     obs, actions = demonstration_arrays(episodes, config.successful_only, target=config.target)
     generator = torch.Generator().manual_seed(config.seed)

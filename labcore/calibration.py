@@ -78,7 +78,7 @@ class Calibration:
 
 def calibrate(env_id: str, targets: list[float], noise_levels: list[float], n_episodes: int, seed: int, workers: int | None = None,
               max_episode_steps: int = 150, family: str = "gaussian") -> Calibration:
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     behaviour_spec(family, noise_levels[0])  # fail early on an unknown family
     rates = [success_rate(env_id, s, n_episodes, seed, workers, max_episode_steps=max_episode_steps, family=family)

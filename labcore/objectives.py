@@ -54,23 +54,23 @@ def _mean_nll(logp_steps: torch.Tensor, mask: torch.Tensor | None) -> torch.Tens
 
 
 def cpl_loss(
-    logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, alpha: float, lam: float = 0.5,
+    logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, alpha: float, contrastive_bias: float = 0.5,
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """CPL (Hejna et al. 2023): score ``S = alpha sum_t logp_t``; loss ``softplus(-(S_w - lam S_l))``.
+    """CPL (Hejna et al. 2023): score ``S = alpha sum_t logp_t``; loss ``softplus(-(S_w - bias S_l))``.
 
-    ``logp_*_steps: [B, T]``. ``lam`` in (0, 1] is the conservative bias (1: plain contrastive).
+    ``logp_*_steps: [B, T]``. ``contrastive_bias`` in (0, 1] is CPL's conservative bias (1: plain contrastive).
     """
     S_w = alpha * _masked_sum(logp_w_steps, mask_w)
     S_l = alpha * _masked_sum(logp_l_steps, mask_l)
-    return F.softplus(-(S_w - lam * S_l))
+    return F.softplus(-(S_w - contrastive_bias * S_l))
 
 
 def cpl_bc_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, alpha: float, bc_weight: float,
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """CPL+BC: the contrastive term with ``lam = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
+    """CPL+BC: the contrastive term with ``contrastive_bias = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
     return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
 
 
@@ -81,7 +81,7 @@ def biased_preference_loss(score_a: torch.Tensor, score_b: torch.Tensor, y: torc
 
     where ``y = P(a preferred)`` (1, 0, or 0.5 for a tie) and ``bias`` in (0, 1]
     (1: the plain Bradley-Terry ``-log sigmoid``). With ``y = 1`` it is
-    :func:`cpl_loss`'s ``softplus(-(S_w - lam S_l))``; it is the official CPL
+    :func:`cpl_loss`'s ``softplus(-(S_w - bias S_l))``; it is the official CPL
     code's ``biased_bce_with_logits`` with the label read the other way round.
     """
     if not (0 < bias <= 1):
@@ -118,22 +118,22 @@ def ppl_score(logp_steps: torch.Tensor, kl_steps: torch.Tensor, alpha: float, ga
 
 def ppl_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, kl_w_steps: torch.Tensor, kl_l_steps: torch.Tensor,
-    alpha: float, gamma: float, horizon: int, lam: float = 1.0,
+    alpha: float, gamma: float, horizon: int, contrastive_bias: float = 1.0,
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """PPL: ``-log sigmoid(S_w - S_l)`` with :func:`ppl_score`; with a conservative bias, ``softplus(-(S_w - lam S_l))``.
+    """PPL: ``-log sigmoid(S_w - S_l)`` with :func:`ppl_score`; with a conservative bias, ``softplus(-(S_w - bias S_l))``.
 
     ``kl_*_steps[b, t]`` is ``KL(mu_sigma(.|s_t) || pi(.|s_t))``, the KL of the
     segment's behaviour policy (its policy label) from the learned policy at
     step ``t``: closed form for Gaussians (:func:`gaussian_kl`), or the
-    one-sample estimate (:func:`kl_one_sample`). ``lam = 1`` (the default) is the
-    plain Bradley-Terry form (``softplus(-x) = -log sigmoid(x)``); ``lam < 1`` is
+    one-sample estimate (:func:`kl_one_sample`). ``contrastive_bias = 1`` (the default) is the
+    plain Bradley-Terry form (``softplus(-x) = -log sigmoid(x)``); below 1 it is
     CPL's conservative bias, which stops the optimiser from widening the margin
     by making both segments unlikely (notebook 04 shows both).
     """
     S_w = ppl_score(logp_w_steps, kl_w_steps, alpha, gamma, horizon, mask_w)
     S_l = ppl_score(logp_l_steps, kl_l_steps, alpha, gamma, horizon, mask_l)
-    return F.softplus(-(S_w - lam * S_l))
+    return F.softplus(-(S_w - contrastive_bias * S_l))
 
 
 def ppl_bc_loss(
@@ -141,7 +141,7 @@ def ppl_bc_loss(
     alpha: float, gamma: float, horizon: int, bc_weight: float,
     mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``lam = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
+    """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``contrastive_bias = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
     return ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
 
 
@@ -181,10 +181,10 @@ def rwr_weights(rewards: torch.Tensor, beta: float) -> torch.Tensor:
     return torch.softmax(rewards / beta, dim=-1)
 
 
-def generalized_advantages(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, gamma: float = 0.99, lam: float = 0.95) -> tuple[torch.Tensor, torch.Tensor]:
+def generalized_advantages(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, gamma: float = 0.99, gae_lambda: float = 0.95) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE(gamma, lambda): ``rewards, dones [T]``, ``values [T+1]`` -> ``(advantages [T], returns [T])``.
 
-    ``delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t``; ``A_t = delta_t + gamma lam (1 - d_t) A_{t+1}``.
+    ``delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t``; ``A_t = delta_t + gamma gae_lambda (1 - d_t) A_{t+1}``.
     """
     if values.shape[-1] != rewards.shape[-1] + 1:
         raise ValueError("values needs one more entry than rewards (the bootstrap value).")
@@ -193,7 +193,7 @@ def generalized_advantages(rewards: torch.Tensor, values: torch.Tensor, dones: t
     advantages = torch.zeros_like(rewards)
     running = torch.zeros_like(rewards[..., 0])
     for t in range(rewards.shape[-1] - 1, -1, -1):
-        running = deltas[..., t] + gamma * lam * not_done[..., t] * running
+        running = deltas[..., t] + gamma * gae_lambda * not_done[..., t] * running
         advantages[..., t] = running
     return advantages, advantages + values[..., :-1]
 

@@ -168,7 +168,7 @@ def train_piql(
     history the reward model's losses and, every ``eval_every`` IQL updates,
     the mean losses and ``success_rate`` (with ``evaluate_fn``).
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 11])

@@ -291,8 +291,12 @@ def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progres
 
 
 def run_study(profile: str, tasks=None, workers: int | None = None, progress: bool = True, cell_dir: Path = CELL_DIR,
-              max_cells: int | None = None, scale: StudyScale | None = None) -> dict:
-    """Run every missing cell of the profile (at most ``max_cells``), then merge all cell files into the study record."""
+              max_cells: int | None = None, scale: StudyScale | None = None, methods=None, training_seeds=None) -> dict:
+    """Run every missing cell of the profile (at most ``max_cells``), then merge all cell files into the study record.
+
+    ``methods`` / ``training_seeds`` restrict what runs *now* (e.g. BC on every task first, to see which tasks
+    leave room above BC); the other cells stay planned and are listed as missing in the merged record.
+    """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     scale = scale or SCALES[profile]
@@ -302,6 +306,13 @@ def run_study(profile: str, tasks=None, workers: int | None = None, progress: bo
     todo = [c for c in cells if read_cell(cell_path(profile, *c, cell_dir), protocol_hash(protocol(scale, c[0], c[1], c[2]))) is None]
     print(f"ppl-study ({profile}): {len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run"
           + (f" (at most {max_cells} now)" if max_cells is not None else ""), flush=True)
+    if methods is not None:
+        unknown = set(methods) - set(METHODS) - set(RETURN_CONTRASTS)
+        if unknown:
+            raise ValueError(f"unknown method(s) {sorted(unknown)}; the study has {METHODS + RETURN_CONTRASTS}.")
+        todo = [c for c in todo if c[2] in methods]
+    if training_seeds is not None:
+        todo = [c for c in todo if c[3] in training_seeds]
     if max_cells is not None:
         todo = todo[:max_cells]
     prepared: dict[tuple[str, str], PreparedDataset] = {}

@@ -164,7 +164,7 @@ def ppo_finetune(
     (simulator) return, their success rate (stochastic actions), the policy and
     value losses, PPO's clip fraction and approximate KL to the previous policy.
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     torch.manual_seed(cfg.seed)
     policy = copy.deepcopy(reference).train()

@@ -223,7 +223,7 @@ def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: st
     Deterministic by default for checkpoints without added noise (the evaluation
     protocol); scripted experts and noisy policies sample with the episode seed.
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     from labcore.viz import rerun_scene as rs
 

@@ -1,16 +1,17 @@
-"""Reproducing the seed report's Meta-World result: DPO collapses, DPOP and RLHF do not.
+"""Reproducing the course report's Meta-World result ("Preference Optimization for Continuous Robotic Control"): DPO collapses, DPOP and RLHF do not.
 
     python -m labcore reproduce metaworld-dpo --task bin-picking-v3 --profile lab --out FILE.json
 
-The pipeline (seed-2 recipe, LAB_NOTES section 2, with the lab's choices noted):
+The pipeline, in five stages that notebook 03 calls one at a time and
+:func:`reproduce_dpo` composes (the course report's recipe, with the lab's choices noted):
 
 1. demonstrations from the scripted expert (with action noise 0.1; the clone
    learns the expert's intended action, see :mod:`labcore.bc`), on benchmark
    seeds from 1000 up;
 2. the BC reference policy (Gaussian MLP, fixed log std -1, 60 epochs);
 3. stochastic rollouts of the reference (sampling its Gaussian) and pairs by
-   the seed-2 rule, 10 per rollout; the preference methods train on the
-   success-versus-failure pairs, as the seed's DPO did;
+   the report's rule, 10 per rollout; the preference methods train on the
+   success-versus-failure pairs, as the report's DPO did;
 4. DPO (beta 0.01, per-step mean log-probs, Adam 1e-5 cosine, 20 epochs,
    batch 32, clip 1), DPOP with the penalty outside (lambda 0.5, the seed
    report) and inside (beta 0.3, lambda 50, the DPOP paper), and RLHF
@@ -65,11 +66,11 @@ class ReproduceScale:
     demo_noise: float = 0.1
     """Action noise of the demonstrations."""
     ppo_iterations: int = 60
-    """PPO on the learned reward: rollout-and-update rounds (the seed's 60)."""
+    """PPO on the learned reward: rollout-and-update rounds (the report's 60)."""
     ppo_episodes: int = 64
-    """PPO: episodes per round (the seed's 64)."""
+    """PPO: episodes per round (the report's 64)."""
     max_episode_steps: int = 150
-    """Episode length (the seed report's 150 on Meta-World)."""
+    """Episode length (the report's 150 on Meta-World)."""
     bc_log_std: float = -1.0
     """Fixed log std of the BC policy (and so of every policy fine-tuned from it): the noise of its stochastic rollouts."""
 
@@ -102,25 +103,136 @@ def reproduce_metaworld_dpo(
     task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, rrd_dir: str | Path | None = None,
     policy_dir: str | Path | None = None,
 ) -> dict:
-    """Run the whole pipeline for one Meta-World task; returns the result record (see :func:`reproduce_dpo`)."""
+    """Run the whole pipeline for one Meta-World task; returns the result record (see :func:`reproduce_dpo`).
+
+    Notebook 03 calls the same stages one at a time: :func:`collect_demonstrations`,
+    :func:`train_reference`, :func:`reference_rollouts_and_pairs`,
+    :func:`train_preference_method` and :func:`train_rlhf`, :func:`evaluate_method`.
+    """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     env_id = task if task.startswith("metaworld/") else f"metaworld/{task}"
     return reproduce_dpo(env_id, profile, SCALES[profile], "metaworld-dpo", seed, workers, progress, rrd_dir, policy_dir)
 
 
+@dataclass
+class PreferenceData:
+    """Stage 3's output: stochastic rollouts of the reference and their pairs by the report's rule."""
+
+    rollouts: list
+    """The reference's rollouts (``Episode``), numbered ``episode_id = 0, 1, ...``."""
+    pairs: list
+    """Every pair by the report's rule (``PreferencePair``), ties included."""
+    decisive: list
+    """The success-versus-failure pairs the preference methods train on."""
+    data: EpisodeTensors
+    """The rollouts as padded tensors."""
+    index: PairIndex
+    """``decisive`` as windows into ``data``."""
+    strict_index: PairIndex
+    """Every strict pair as windows into ``data`` (the reward model's training set)."""
+
+
+def pair_record(prefs: PreferenceData) -> dict:
+    """What a replay needs to find a training pair again: the decisive pairs' rollout indices (preferred first)
+    and every rollout's return (to check that a re-simulated rollout is the same one)."""
+    decisive = [[p.episode_a, p.episode_b] if p.label == 1.0 else [p.episode_b, p.episode_a] for p in prefs.decisive]
+    return {"decisive_pairs": decisive, "rollout_returns": [float(r.rewards.sum()) for r in prefs.rollouts]}
+
+
+def collect_demonstrations(env_id: str, scale: ReproduceScale, seed: int = 0, workers: int | None = None, progress: bool = True) -> list:
+    """Stage 1: ``scale.demos`` scripted demonstrations (action noise ``scale.demo_noise``), benchmark seeds 1000 and up."""
+    return run_jobs(collection_jobs(env_id, scale.demos, seed, max_episode_steps=scale.max_episode_steps),
+                    [PolicySpec("scripted", scale.demo_noise)], workers, "demonstrations", progress)
+
+
+def train_reference(demos: list, scale: ReproduceScale, seed: int = 0, progress: bool = True):
+    """Stage 2: the BC reference (fixed log std ``scale.bc_log_std``); returns ``(policy, loss per epoch)``."""
+    return train_bc(demos, BCConfig(epochs=scale.bc_epochs, seed=seed, log_std=scale.bc_log_std), progress)
+
+
+def reference_rollouts_and_pairs(env_id: str, reference, scale: ReproduceScale, seed: int = 0, workers: int | None = None,
+                                 progress: bool = True) -> PreferenceData:
+    """Stage 3: ``scale.rollouts`` stochastic rollouts of the reference, ``scale.pairs_per_rollout`` pairs each by the report's rule."""
+    with tempfile.TemporaryDirectory() as tmp:
+        ref_path = save_policy(reference, Path(tmp) / "bc.pt")
+        rollouts = run_jobs(collection_jobs(env_id, scale.rollouts, seed + 1, max_episode_steps=scale.max_episode_steps),
+                            [PolicySpec("checkpoint", None, str(ref_path))], workers, "reference rollouts", progress)
+    for i, ep in enumerate(rollouts):
+        ep.episode_id = i
+    pairs = seed2_episode_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
+    decisive = [p for p in pairs if rollouts[p.episode_a].succeeded != rollouts[p.episode_b].succeeded]
+    if not decisive:
+        raise RuntimeError("the reference rollouts contain no success-versus-failure pair; use a larger profile.")
+    data = EpisodeTensors.from_episodes(rollouts)
+    T = data.obs.shape[1]
+    return PreferenceData(rollouts, pairs, decisive, data, PairIndex.from_pairs(decisive, rollouts, T), PairIndex.from_pairs(pairs, rollouts, T))
+
+
+def train_preference_method(name: str, reference, prefs: PreferenceData, scale: ReproduceScale, seed: int = 0, epochs: int | None = None,
+                            loss_fn=None, rrd_dir: str | Path | None = None, env_id: str = "", profile: str = "", progress: bool = True):
+    """Stage 4a: one of ``PREFERENCE_METHODS`` on the decisive pairs; returns the :class:`TrainingResult`.
+
+    ``loss_fn(logp_w, logp_l, ref_w, ref_l) -> [B]`` replaces the library's loss of that
+    method (a student's own DPO, say) in the same trainer; ``epochs`` overrides the scale's.
+    """
+    if name not in PREFERENCE_METHODS:
+        raise ValueError(f"unknown preference method {name!r}; choose from {', '.join(PREFERENCE_METHODS)}.")
+    callbacks = curve_loggers(rrd_dir, env_id, profile, name)
+    try:
+        cfg = PreferenceConfig(epochs=scale.epochs if epochs is None else epochs, seed=seed, **PREFERENCE_METHODS[name])
+        return train_preferences(reference, prefs.data, prefs.index, cfg, on_epoch=callbacks, progress=progress, loss_fn=loss_fn)
+    finally:
+        for cb in callbacks:
+            cb.close()
+
+
+def train_rlhf(reference, prefs: PreferenceData, scale: ReproduceScale, env_id: str, seed: int = 0, workers: int | None = None,
+               rrd_dir: str | Path | None = None, profile: str = "", progress: bool = True) -> dict:
+    """Stage 4b: a Bradley-Terry reward model on every strict pair, then RWR (offline) and PPO (online) on it.
+
+    Returns ``{"reward_history", "rlhf_rwr": policy, "rlhf_ppo": policy, "ppo_history"}``.
+    """
+    rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed)
+    reward_model, reward_history = train_reward_model(prefs.data, prefs.strict_index, rlhf_cfg, progress)
+    rwr_policy, _ = rwr_finetune(reference, prefs.data, reward_model, rlhf_cfg, progress)
+    callbacks = curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo")
+    try:
+        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,
+                            max_episode_steps=scale.max_episode_steps)
+        ppo_policy, ppo_history = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
+    finally:
+        for cb in callbacks:
+            cb.close()
+    return {"reward_history": reward_history, "rlhf_rwr": rwr_policy, "rlhf_ppo": ppo_policy, "ppo_history": ppo_history}
+
+
+def evaluate_method(name: str, policy, history: list | None, env_id: str, scale: ReproduceScale, policy_dir: str | Path | None = None,
+                    workers: int | None = None, progress: bool = True) -> dict:
+    """Stage 5: the evaluation protocol for one final policy, with its training curves; one entry of the record's ``methods``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_policy(policy, Path(policy_dir or tmp) / f"{name}.pt")
+        ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers,
+                      max_episode_steps=scale.max_episode_steps, progress=progress)
+    entry = ev.as_dict()
+    if name == "rlhf_ppo" and history:
+        entry.update({key + "_per_iteration": [m[key] for m in history] for key in ("learned_return", "env_return", "rollout_success_rate", "approx_kl")})
+    elif history:
+        entry.update({key + "_per_epoch": [m[key] for m in history] for key in ("logp_chosen", "logp_rejected", "accuracy", "mean_abs_action_mean", "loss")})
+    return entry
+
+
 def reproduce_dpo(
     env_id: str, profile: str, scale: ReproduceScale, experiment: str, seed: int = 0, workers: int | None = None, progress: bool = True,
     rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None,
 ) -> dict:
-    """Run the whole pipeline for one environment at one scale; returns the result record.
+    """Run the five stages for one environment at one scale; returns the result record.
 
     With ``rrd_dir``, each preference method's training curves stream to
     ``<rrd_dir>/<task>_<profile>_<method>.rrd`` (open with ``rerun FILE.rrd``).
     With ``policy_dir``, every final policy is kept as ``<policy_dir>/<method>.pt``
     (``bc.pt`` is the reference), e.g. for the replay notebook.
     """
-    steps = scale.max_episode_steps
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -135,70 +247,38 @@ def reproduce_dpo(
             print(text, flush=True)
 
     say(f"[1/5] {scale.demos} demonstrations of {env_id}")
-    demos = run_jobs(collection_jobs(env_id, scale.demos, seed, max_episode_steps=steps), [PolicySpec("scripted", scale.demo_noise)], workers, "demonstrations", progress)
+    demos = collect_demonstrations(env_id, scale, seed, workers, progress)
     lap("demonstrations")
     say("[2/5] behaviour cloning")
-    reference, bc_history = train_bc(demos, BCConfig(epochs=scale.bc_epochs, seed=seed, log_std=scale.bc_log_std), progress)
+    reference, bc_history = train_reference(demos, scale, seed, progress)
     lap("bc")
-    with tempfile.TemporaryDirectory() as tmp:
-        ref_path = save_policy(reference, Path(tmp) / "bc.pt")
-        say(f"[3/5] {scale.rollouts} rollouts of the reference and seed-2 pairs")
-        rollouts = run_jobs(collection_jobs(env_id, scale.rollouts, seed + 1, max_episode_steps=steps), [PolicySpec("checkpoint", None, str(ref_path))],
-                            workers, "reference rollouts", progress)
-        for i, ep in enumerate(rollouts):
-            ep.episode_id = i
-        pairs = seed2_episode_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
-        decisive = [p for p in pairs if rollouts[p.episode_a].succeeded != rollouts[p.episode_b].succeeded]
-        data = EpisodeTensors.from_episodes(rollouts)
-        lap("rollouts")
-        if not decisive:
-            raise RuntimeError("the reference rollouts contain no success-versus-failure pair; use a larger profile.")
-        index = PairIndex.from_pairs(decisive, rollouts, data.obs.shape[1])
-        say(f"[4/5] training on {len(index)} success-vs-failure pairs (of {len(pairs)})")
-        policies, histories = {"bc": reference}, {}
-        for name, kwargs in PREFERENCE_METHODS.items():
-            callbacks = curve_loggers(rrd_dir, env_id, profile, name)
-            result = train_preferences(reference, data, index, PreferenceConfig(epochs=scale.epochs, seed=seed, **kwargs),
-                                       on_epoch=callbacks, progress=progress)
-            for cb in callbacks:
-                cb.close()
-            policies[name], histories[name] = result.policy, result.history
-            lap(f"train_{name}")
-        rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed)
-        all_strict = PairIndex.from_pairs(pairs, rollouts, data.obs.shape[1])
-        reward_model, reward_history = train_reward_model(data, all_strict, rlhf_cfg, progress)
-        policies["rlhf_rwr"], _ = rwr_finetune(reference, data, reward_model, rlhf_cfg, progress)
-        lap("train_rlhf_rwr")
-        say(f"      PPO on the learned reward: {scale.ppo_iterations} rounds of {scale.ppo_episodes} episodes")
-        callbacks = curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo")
-        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed, max_episode_steps=steps)
-        policies["rlhf_ppo"], histories["rlhf_ppo"] = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
-        for cb in callbacks:
-            cb.close()
-        lap("train_rlhf_ppo")
-        say(f"[5/5] evaluating {len(policies)} policies on {scale.eval_seeds} x {scale.eval_goals} goals")
-        methods = {}
-        for name, policy in policies.items():
-            path = save_policy(policy, Path(policy_dir or tmp) / f"{name}.pt")
-            ev = evaluate(env_id, PolicySpec("checkpoint", None, str(path)), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers,
-                          max_episode_steps=steps, progress=progress)
-            entry = ev.as_dict()
-            if name == "rlhf_ppo":
-                h = histories[name]
-                entry.update({key + "_per_iteration": [m[key] for m in h] for key in ("learned_return", "env_return", "rollout_success_rate", "approx_kl")})
-            elif name in histories:
-                h = histories[name]
-                entry.update({key + "_per_epoch": [m[key] for m in h] for key in ("logp_chosen", "logp_rejected", "accuracy", "mean_abs_action_mean", "loss")})
-            methods[name] = entry
-            say(f"      {name:>13}: success {ev.success_rate:.1%} (95% CI {ev.ci95[0]:.1%}-{ev.ci95[1]:.1%})")
-        lap("evaluation")
+    say(f"[3/5] {scale.rollouts} rollouts of the reference and their pairs")
+    prefs = reference_rollouts_and_pairs(env_id, reference, scale, seed, workers, progress)
+    lap("rollouts")
+    say(f"[4/5] training on {len(prefs.index)} success-vs-failure pairs (of {len(prefs.pairs)})")
+    policies, histories = {"bc": reference}, {}
+    for name in PREFERENCE_METHODS:
+        result = train_preference_method(name, reference, prefs, scale, seed, rrd_dir=rrd_dir, env_id=env_id, profile=profile, progress=progress)
+        policies[name], histories[name] = result.policy, result.history
+        lap(f"train_{name}")
+    say(f"      RLHF: reward model, RWR, then PPO on the learned reward ({scale.ppo_iterations} rounds of {scale.ppo_episodes} episodes)")
+    rlhf = train_rlhf(reference, prefs, scale, env_id, seed, workers, rrd_dir, profile, progress)
+    policies["rlhf_rwr"], policies["rlhf_ppo"], histories["rlhf_ppo"] = rlhf["rlhf_rwr"], rlhf["rlhf_ppo"], rlhf["ppo_history"]
+    lap("train_rlhf")
+    say(f"[5/5] evaluating {len(policies)} policies on {scale.eval_seeds} x {scale.eval_goals} goals")
+    methods = {}
+    for name, policy in policies.items():
+        methods[name] = evaluate_method(name, policy, histories.get(name), env_id, scale, policy_dir, workers, progress)
+        say(f"      {name:>13}: success {methods[name]['success_rate']:.1%} (95% CI {methods[name]['ci95'][0]:.1%}-{methods[name]['ci95'][1]:.1%})")
+    lap("evaluation")
     return {
         "experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": asdict(scale),
         "selection": "final policy of each method; evaluation seeds 0.. are disjoint from the training data's 1000..",
         "reference": {"demo_success_rate": float(np.mean([d.succeeded for d in demos])), "bc_final_mse": bc_history[-1],
-                      "rollout_success_rate": float(np.mean([r.succeeded for r in rollouts]))},
-        "pairs": {"total": len(pairs), "success_vs_failure": len(decisive)},
-        "reward_model": reward_history[-1] if reward_history else None,
+                      "rollout_success_rate": float(np.mean([r.succeeded for r in prefs.rollouts]))},
+        "pairs": {"total": len(prefs.pairs), "success_vs_failure": len(prefs.decisive)},
+        **pair_record(prefs),
+        "reward_model": rlhf["reward_history"][-1] if rlhf["reward_history"] else None,
         "methods": methods,
         "timings_s": timings,
         "total_s": float(sum(timings.values())),

@@ -69,7 +69,7 @@ class RLHFConfig:
 
 def train_reward_model(data: EpisodeTensors, pairs: PairIndex, cfg: RLHFConfig, progress: bool = True) -> tuple[RewardModel, list[dict]]:
     """Fit ``r_phi`` to the preferences; history holds loss and accuracy per epoch."""
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     torch.manual_seed(cfg.seed)
     model = RewardModel(data.obs.shape[-1], data.actions.shape[-1])
@@ -96,7 +96,7 @@ def train_reward_model(data: EpisodeTensors, pairs: PairIndex, cfg: RLHFConfig, 
 
 def rwr_finetune(reference: GaussianMLPPolicy, data: EpisodeTensors, reward: RewardModel, cfg: RLHFConfig, progress: bool = True) -> tuple[GaussianMLPPolicy, torch.Tensor]:
     """RWR from the reference on the rollouts in ``data``; returns the policy and the rollout weights ``[N]``."""
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     with torch.no_grad():
         R = reward.segment_return(data.obs, data.actions, data.mask, cfg.pooling)

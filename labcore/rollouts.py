@@ -223,7 +223,7 @@ def run_jobs(
     jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec], workers: int | None = None, desc: str = "episodes", progress: bool = True
 ) -> list[Episode]:
     """Run every job, in parallel when ``workers > 1``; results keep the order of ``jobs``."""
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     policies = tuple(policies)
     workers = default_workers() if workers is None else max(1, int(workers))

@@ -95,7 +95,7 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     starts or ends. Returns ``(scores [S], info)``; ``info`` holds the values
     (``value_first``, ``value_last``) and the number of expert steps simulated.
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     from labcore.oracle import regret_score
     from labcore.rollouts import default_workers

@@ -179,7 +179,7 @@ def train_on_segments(
     mean loss, preference accuracy on strict pairs and chosen log-probability
     since the previous record, and ``success_rate`` when ``evaluate_fn`` is given.
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     if data.behaviour_log_prob is None and cfg.method in ("ppl", "ppl_bc"):
         raise ValueError("PPL needs the behaviour policies' log-densities (EpisodeTensors.behaviour_log_prob).")

@@ -155,7 +155,7 @@ class PreferenceConfig:
     beta: float = 0.01
     """DPO / DPOP temperature."""
     lam: float = 0.5
-    """DPOP penalty weight (``dpop_*``) or CPL conservative bias (``cpl``)."""
+    """DPOP's penalty weight lambda (``dpop_*`` only)."""
     alpha: float = 0.1
     """CPL / PPL temperature."""
     gamma: float = 0.99
@@ -164,8 +164,8 @@ class PreferenceConfig:
     """PPL look-ahead ``L`` inside the segment."""
     bc_weight: float = 1.0
     """CPL+BC and PPL+BC: weight of the BC term."""
-    ppl_lam: float = 1.0
-    """PPL / PPL-deterministic conservative bias: 1 is the plain ``-log sigmoid(S_w - S_l)``, below 1 CPL's bias."""
+    contrastive_bias: float = 1.0
+    """CPL / PPL / PPL-deterministic conservative bias in (0, 1]: 1 is the plain ``-log sigmoid(S_w - S_l)`` (CPL's release uses 0.5)."""
     assumed_std: float = 0.1
     """PPL-deterministic: the std assumed for every segment's behaviour policy."""
     reduction: str = "mean"
@@ -212,9 +212,12 @@ def bfloat16_mean(policy: GaussianMLPPolicy, obs: torch.Tensor) -> torch.Tensor:
 
 def pair_losses(
     policy: GaussianMLPPolicy, data: EpisodeTensors, ref_logp: torch.Tensor, pairs: PairIndex, idx: torch.Tensor,
-    cfg: PreferenceConfig, mean_cache: torch.Tensor | None = None,
+    cfg: PreferenceConfig, mean_cache: torch.Tensor | None = None, loss_fn: Callable | None = None,
 ) -> dict[str, torch.Tensor]:
     """Loss ``[b]`` and diagnostics for the minibatch ``idx`` of pairs.
+
+    ``loss_fn(logp_w, logp_l, ref_w, ref_l) -> [b]`` (DPO-family methods only) replaces the
+    library's loss, so that a student's own objective drives the same trainer.
 
     Both sides are cut to their windows (``[b, L]`` steps, ``L`` the longest
     window of the batch) and go through the policy in one forward pass.
@@ -242,10 +245,20 @@ def pair_losses(
     if m in ("dpo", "dpop_inside", "dpop_outside"):
         pw, pl = reduce_steps(lw, cfg.reduction, mw), reduce_steps(ll, cfg.reduction, ml)
         rw, rl = reduce_steps(ref[:b], cfg.reduction, mw), reduce_steps(ref[b:], cfg.reduction, ml)
-        loss = obj.dpo_loss(pw, pl, rw, rl, cfg.beta) if m == "dpo" else obj.dpop_loss(pw, pl, rw, rl, cfg.beta, cfg.lam, m.split("_")[1])
+        if loss_fn is not None:
+            loss = loss_fn(pw, pl, rw, rl)
+            if not isinstance(loss, torch.Tensor) or loss.shape != pw.shape:
+                raise ValueError(f"loss_fn must return a tensor of shape {tuple(pw.shape)} (one loss per pair); got "
+                                 f"{type(loss).__name__} {tuple(getattr(loss, 'shape', ()))}.")
+        elif m == "dpo":
+            loss = obj.dpo_loss(pw, pl, rw, rl, cfg.beta)
+        else:
+            loss = obj.dpop_loss(pw, pl, rw, rl, cfg.beta, cfg.lam, m.split("_")[1])
         score_gap = (pw - rw) - (pl - rl)
+    elif loss_fn is not None:
+        raise ValueError(f"loss_fn replaces DPO-family losses only; method {m!r} has its own.")
     elif m in ("cpl", "cpl_bc"):
-        loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.lam, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml)
+        loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.contrastive_bias, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml)
         score_gap = (lw * mw).sum(-1) - (ll * ml).sum(-1)
     else:
         std = torch.exp(policy.log_std).expand_as(mu)
@@ -256,7 +269,7 @@ def pair_losses(
         if m == "ppl_bc":
             loss = obj.ppl_bc_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.bc_weight, mw, ml)
         else:
-            loss = obj.ppl_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.ppl_lam, mw, ml)
+            loss = obj.ppl_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.contrastive_bias, mw, ml)
         score_gap = obj.ppl_score(lw, kl[:b], cfg.alpha, cfg.gamma, cfg.horizon, mw) - obj.ppl_score(ll, kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, ml)
     with torch.no_grad():
         chosen_mean_abs = (mu[:b].abs().mean(-1) * mw).sum() / mw.sum()
@@ -280,16 +293,18 @@ def train_preferences(
     reference: GaussianMLPPolicy, data: EpisodeTensors, pairs: PairIndex, cfg: PreferenceConfig,
     evaluate_fn: Callable[[GaussianMLPPolicy], float] | None = None,
     on_epoch: list[Callable[[int, dict], None]] | None = None, progress: bool = True,
-    checkpoint_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
+    checkpoint_dir: str | os.PathLike | None = None, checkpoint_every: int = 0, loss_fn: Callable | None = None,
 ) -> TrainingResult:
     """Fine-tune a copy of ``reference`` on ``pairs``; the reference itself stays frozen.
+
+    ``loss_fn`` (see :func:`pair_losses`) replaces a DPO-family method's loss.
 
     With ``checkpoint_dir``, the policy is saved (atomically, with the config and
     the history so far) as ``<method>_epoch<k>.pt`` every ``checkpoint_every``
     epochs and after the last one, so intermediate policies can be evaluated or
     replayed later.
     """
-    from tqdm.auto import tqdm
+    from labcore.progress import tqdm
 
     keep_freed_memory()
     policy = copy.deepcopy(reference).train()
@@ -311,7 +326,7 @@ def train_preferences(
             metrics.update({k: v / len(pairs) for k, v in sums.items()})
         else:  # before training the policy is the reference, whose means are cached
             with torch.no_grad():
-                out = pair_losses(policy, data, ref_logp, pairs, torch.arange(len(pairs)), cfg, mean_cache=ref_mean)
+                out = pair_losses(policy, data, ref_logp, pairs, torch.arange(len(pairs)), cfg, mean_cache=ref_mean, loss_fn=loss_fn)
             metrics.update({k: float(v.mean()) for k, v in out.items()})
         metrics["accuracy"] = metrics.pop("correct")
         if evaluate_fn is not None and cfg.eval_every and epoch % cfg.eval_every == 0:
@@ -329,7 +344,7 @@ def train_preferences(
         sums = {k: 0.0 for k in ("loss", "correct", "logp_chosen", "logp_rejected", "mean_abs_action_mean")}
         for k in range(0, len(order), cfg.batch_size):
             idx = order[k:k + cfg.batch_size]
-            out = pair_losses(policy, data, ref_logp, pairs, idx, cfg)
+            out = pair_losses(policy, data, ref_logp, pairs, idx, cfg, loss_fn=loss_fn)
             loss = out["loss"].mean()
             optimiser.zero_grad()
             loss.backward()

@@ -29,3 +29,25 @@ def test_executed_in_order_without_errors(path):
 def test_under_three_megabytes(path):
     size = path.stat().st_size
     assert size < MAX_BYTES, f"{path.name} is {size / 1e6:.2f} MB; keep committed notebooks under 3 MB"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_a_lesson_opens_with_the_setup_check_and_ends_with_takeaway_and_exercises(path):
+    nb = nbformat.read(path, as_version=4)
+    first_code = next(c for c in nb.cells if c.cell_type == "code")
+    assert "check_environment(" in first_code.source, f"{path.name}: the first code cell should check the environment"
+    markdown = [c.source for c in nb.cells if c.cell_type == "markdown"]
+    assert any("## What to take away" in s for s in markdown), f"{path.name}: no 'What to take away' section"
+    assert any("## Exercises" in s for s in markdown[-3:]), f"{path.name}: no 'Exercises' section near the end"
+    assert any(s.lstrip("`otter \n").startswith("# ASSIGNMENT CONFIG") for s in markdown), f"{path.name}: no graded questions"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_no_machine_paths_or_widget_stubs_in_outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    for i, cell in enumerate(nb.cells):
+        for out in cell.get("outputs", []):
+            text = out.get("text", "") + "".join(v for k, v in out.get("data", {}).items() if k == "text/plain" and isinstance(v, str))
+            for marker in ("/work/", "/home/", "/root/", "/tmp/", ".venv/"):
+                assert marker not in text, f"{path.name}: cell {i} shows a machine path ({marker}): {text[:120]!r}"
+            assert "HBox(children=" not in text, f"{path.name}: cell {i} stored a progress-bar widget stub; run headless (LAB_HEADLESS=1)"

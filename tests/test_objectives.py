@@ -39,7 +39,7 @@ def test_dpop_placements_hand_values():
 def test_cpl_hand_value_and_mask():
     w, l = t(-1.0, -2.0)[None], t(-3.0, -1.0)[None]
     # S_w = 0.1 * -3 = -0.3, S_l = 0.1 * -4 = -0.4; softplus(-(-0.3 - 0.5 * -0.4)) = softplus(0.1)
-    assert obj.cpl_loss(w, l, alpha=0.1, lam=0.5).item() == pytest.approx(math.log1p(math.exp(0.1)))
+    assert obj.cpl_loss(w, l, alpha=0.1, contrastive_bias=0.5).item() == pytest.approx(math.log1p(math.exp(0.1)))
     mask = t(1.0, 0.0)[None]
     assert obj.cpl_loss(w, l, 0.1, 0.5, mask, mask).item() == pytest.approx(math.log1p(math.exp(-(-0.1 - 0.5 * -0.3))))
     bc = obj.cpl_bc_loss(w, l, alpha=0.1, bc_weight=2.0)
@@ -144,6 +144,6 @@ def test_ppl_conservative_bias_by_hand():
     S_w = alpha * ((-1.0 - 0.9 * 0.5) + 0.9 * -2.0)
     S_l = alpha * ((-3.0 - 0.9 * 2.0) + 0.9 * -1.0)
     plain = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1)
-    biased = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1, lam=0.5)
+    biased = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1, contrastive_bias=0.5)
     assert plain.item() == pytest.approx(math.log1p(math.exp(-(S_w - S_l))), rel=1e-6)
     assert biased.item() == pytest.approx(math.log1p(math.exp(-(S_w - 0.5 * S_l))), rel=1e-6)

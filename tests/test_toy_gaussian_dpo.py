@@ -36,3 +36,16 @@ def test_dpop_stops_where_the_preferred_likelihood_would_fall():
     # log pi(a_w) may not drop below the reference's: |a_w - mu| <= |a_w - mu_ref|, i.e. mu <= 0.2
     assert 0.15 < dpop["mu"][-1] < 0.2 + 1e-2
     assert dpop["logp_w"][-1] >= dpop["logp_w"][0] - 1e-2
+
+
+def test_torch_descent_with_the_library_loss_matches_the_exact_numpy_run():
+    from labcore import objectives as obj
+    from labcore.toy.gaussian_dpo import descend_1d_with_loss, dpo_gradient_descent_1d
+
+    setting = dict(a_w=0.1, a_l=-0.1, mu_ref=0.0, sigma=float(np.exp(-1)), lr=0.01, steps=300)
+    exact = dpo_gradient_descent_1d(beta=0.01, **setting)
+    torch_run = descend_1d_with_loss(lambda pw, pl, rw, rl: obj.dpo_loss(pw, pl, rw, rl, 0.01), **setting)
+    np.testing.assert_allclose(torch_run["mu"], exact["mu"], atol=1e-6)
+    np.testing.assert_allclose(torch_run["loss"], exact["loss"], atol=1e-9)
+    inside = descend_1d_with_loss(lambda pw, pl, rw, rl: obj.dpop_loss(pw, pl, rw, rl, 0.01, 50.0, "inside"), **setting)
+    np.testing.assert_allclose(inside["mu"], dpo_gradient_descent_1d(beta=0.01, dpop_lambda=50.0, **setting)["mu"], atol=1e-6)

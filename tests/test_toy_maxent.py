@@ -133,3 +133,33 @@ def test_sequential_kl_infinite_support_mismatch_is_an_error():
     ref = np.array([[1.0, 0.0], [0.5, 0.5]])
     with pytest.raises(ValueError, match="infinite"):
         sequential_kl(mdp, pi, ref)
+
+
+def test_soft_value_backup_on_a_bandit_by_hand():
+    from labcore.toy import soft_value_backup
+    # one state, two actions with rewards 1 and 3, V = 2, gamma 0.5, alpha 2: 2 log(e^{(1+1)/2} + e^{(3+1)/2})
+    out = soft_value_backup(np.array([[1.0, 3.0]]), np.ones((1, 2, 1)), 0.5, np.array([2.0]), 2.0)
+    assert out == pytest.approx([2.0 * np.log(np.exp(1.0) + np.exp(2.0))])
+
+
+def test_soft_value_backup_fixed_point_is_v_star_and_stays_finite():
+    from labcore.toy import soft_value_backup
+    mdp = random_mdp(6, 3, 0.9, np.random.default_rng(3))
+    sol = soft_value_iteration(mdp, 0.4)
+    np.testing.assert_allclose(soft_value_backup(mdp.R, mdp.P, mdp.gamma, sol.V, 0.4), sol.V, atol=1e-9)
+    # rewards of 500 at temperature 0.01: the max-shift keeps the soft max finite and close to the hard max
+    hard = (500 * mdp.R).max(axis=1)
+    soft = soft_value_backup(500 * mdp.R, mdp.P, 0.0, np.zeros(6), 0.01)
+    assert np.all(np.isfinite(soft)) and np.all(soft >= hard) and np.all(soft <= hard + 0.01 * np.log(3))
+
+
+def test_negative_regret_from_values_and_deviation_sides():
+    from labcore.toy import negative_regret_from_values, policy_deviation_sides
+    mdp = random_mdp(5, 2, 0.8, np.random.default_rng(4))
+    pi = random_policy(5, 2, np.random.default_rng(5))
+    lhs, rhs = policy_deviation_sides(mdp, pi, 0.6)
+    np.testing.assert_allclose(lhs, negative_regret(mdp, pi, 0.6), atol=1e-12)
+    np.testing.assert_allclose(lhs, rhs, atol=1e-9)
+    np.testing.assert_allclose(negative_regret_from_values(np.array([[1.0, 2.0]]), np.array([3.0])), [[-2.0, -1.0]])
+    with pytest.raises(ValueError, match="V_star"):
+        negative_regret_from_values(np.zeros((3, 2)), np.zeros(2))

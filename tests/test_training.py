@@ -255,3 +255,19 @@ def test_bfloat16_forward_matches_float32_and_trains(small_data):
     result = train_preferences(reference, data, index, cfg, progress=False)
     assert result.history[-1]["loss"] < result.history[0]["loss"]
     assert all(p.dtype == torch.float32 for p in result.policy.parameters())  # the optimiser keeps float32 weights
+
+
+def test_a_custom_loss_drives_the_same_trainer(small_data):
+    from labcore import objectives as obj
+
+    eps, pairs, data, reference = small_data
+    index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])
+    cfg = PreferenceConfig(method="dpo", epochs=2, batch_size=8, lr=1e-3, beta=0.5)
+    library = train_preferences(reference, data, index, cfg, progress=False)
+    own = train_preferences(reference, data, index, cfg, progress=False, loss_fn=lambda pw, pl, rw, rl: obj.dpo_loss(pw, pl, rw, rl, 0.5))
+    assert [h["loss"] for h in own.history] == pytest.approx([h["loss"] for h in library.history], rel=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        train_preferences(reference, data, index, cfg, progress=False, loss_fn=lambda pw, pl, rw, rl: (pw - pl).sum())
+    with pytest.raises(ValueError, match="DPO-family"):
+        train_preferences(reference, data, index, PreferenceConfig(method="cpl", epochs=1), progress=False,
+                          loss_fn=lambda pw, pl, rw, rl: pw)

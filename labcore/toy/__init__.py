@@ -13,7 +13,9 @@ from labcore.toy.maxent import (
     SoftPolicyValues,
     kl_per_state,
     negative_regret,
+    negative_regret_from_values,
     policy_deviation_gap,
+    policy_deviation_sides,
     policy_entropy,
     random_mdp,
     random_policy,
@@ -21,6 +23,7 @@ from labcore.toy.maxent import (
     soft_bellman_backup,
     soft_max,
     soft_policy_evaluation,
+    soft_value_backup,
     soft_value_iteration,
 )
 from labcore.toy.mdp import TabularMDP
@@ -34,6 +37,9 @@ __all__ = [
     "negative_regret",
     "sequential_kl",
     "policy_deviation_gap",
+    "policy_deviation_sides",
+    "negative_regret_from_values",
+    "soft_value_backup",
     "policy_entropy",
     "kl_per_state",
     "soft_bellman_backup",

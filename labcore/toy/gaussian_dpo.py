@@ -16,6 +16,9 @@ a consistent gradient moves ``mu`` by about the learning rate per step however
 small ``beta`` makes it, which is why a tiny ``beta`` does not slow the
 collapse. :func:`dpo_gradient_descent_1d` offers plain gradient descent and a
 scalar Adam. Plain numpy, so the whole trajectory is exact.
+:func:`descend_1d_with_loss` runs the same problem through PyTorch's Adam with
+any loss on the four log-probabilities, so that a student's own DPO or DPOP
+(notebook 03's questions) can be watched doing the same thing.
 """
 
 from __future__ import annotations
@@ -65,4 +68,32 @@ def dpo_gradient_descent_1d(
             m1 = 0.9 * m1 + 0.1 * grad
             m2 = 0.999 * m2 + 0.001 * grad**2
             mu -= lr * (m1 / (1 - 0.9 ** (k + 1))) / (np.sqrt(m2 / (1 - 0.999 ** (k + 1))) + 1e-8)
+    return out
+
+
+def descend_1d_with_loss(loss_fn, a_w: float, a_l: float, mu_ref: float, sigma: float, lr: float, steps: int) -> dict[str, np.ndarray]:
+    """PyTorch Adam on ``mu`` for one pair, with ``loss_fn(logp_w, logp_l, ref_w, ref_l) -> [1]`` (tensors of shape ``[1]``).
+
+    Returns ``mu``, ``logp_w``, ``logp_l`` and ``loss`` per step, ``[steps + 1]`` each, as
+    :func:`dpo_gradient_descent_1d` does.
+    """
+    import torch
+
+    mu = torch.tensor([float(mu_ref)], dtype=torch.float64, requires_grad=True)
+    optimiser = torch.optim.Adam([mu], lr=lr)
+    a = torch.tensor([a_w, a_l], dtype=torch.float64)
+
+    def logpdf(x, m):
+        return -0.5 * ((x - m) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
+
+    ref_w, ref_l = logpdf(a[:1], float(mu_ref)), logpdf(a[1:], float(mu_ref))
+    out = {k: np.empty(steps + 1) for k in ("mu", "logp_w", "logp_l", "loss")}
+    for k in range(steps + 1):
+        logp_w, logp_l = logpdf(a[:1], mu), logpdf(a[1:], mu)
+        loss = loss_fn(logp_w, logp_l, ref_w, ref_l).sum()
+        out["mu"][k], out["logp_w"][k], out["logp_l"][k], out["loss"][k] = mu.item(), logp_w.item(), logp_l.item(), loss.item()
+        if k < steps:
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
     return out

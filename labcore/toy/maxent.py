@@ -73,6 +73,15 @@ def soft_max(Q: np.ndarray, alpha: float) -> np.ndarray:
     return m + alpha * np.log(np.exp((Q - m[:, None]) / alpha).sum(axis=-1))
 
 
+def soft_value_backup(R: np.ndarray, P: np.ndarray, gamma: float, V: np.ndarray, alpha: float) -> np.ndarray:
+    """One soft Bellman optimality backup on plain arrays (graded question 1 of notebook 01).
+
+    ``(T V)(s) = alpha log sum_a exp((r(s,a) + gamma sum_{s'} P(s'|s,a) V(s')) / alpha)``;
+    ``R: [S, A]``, ``P: [S, A, S]``, ``V: [S]`` -> ``[S]``.
+    """
+    return soft_max(np.asarray(R) + gamma * (np.asarray(P) @ np.asarray(V)), _check_alpha(alpha))
+
+
 def soft_value_iteration(
     mdp: TabularMDP, alpha: float, tol: float = 1e-12, max_iter: int = 1_000_000
 ) -> SoftOptimalSolution:
@@ -128,7 +137,15 @@ def negative_regret(mdp: TabularMDP, pi: np.ndarray, alpha: float) -> np.ndarray
     """
     alpha = _check_alpha(alpha)
     V_star = soft_value_iteration(mdp, alpha).V
-    return soft_policy_evaluation(mdp, pi, alpha).Q - V_star[:, None]
+    return negative_regret_from_values(soft_policy_evaluation(mdp, pi, alpha).Q, V_star)
+
+
+def negative_regret_from_values(Q_pi: np.ndarray, V_star: np.ndarray) -> np.ndarray:
+    """``-Reg_pi(s,a) = Q^pi(s,a) - V*(s)`` from the two tables; ``Q_pi: [S, A]``, ``V_star: [S]`` -> ``[S, A]``."""
+    Q_pi, V_star = np.asarray(Q_pi, dtype=float), np.asarray(V_star, dtype=float)
+    if Q_pi.ndim != 2 or V_star.shape != Q_pi.shape[:1]:
+        raise ValueError(f"need Q_pi [S, A] and V_star [S]; got {Q_pi.shape} and {V_star.shape}.")
+    return Q_pi - V_star[:, None]
 
 
 def kl_per_state(pi: np.ndarray, pi_ref: np.ndarray) -> np.ndarray:
@@ -166,11 +183,20 @@ def policy_deviation_gap(mdp: TabularMDP, pi: np.ndarray, alpha: float) -> float
     with ``D_pi`` the sequential KL of ``pi`` from ``pi*``. Zero up to rounding
     on every MDP; notebook 01 checks it in front of the reader.
     """
+    lhs, rhs = policy_deviation_sides(mdp, pi, alpha)
+    return float(np.max(np.abs(lhs - rhs)))
+
+
+def policy_deviation_sides(mdp: TabularMDP, pi: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Both sides of the policy deviation identity, each ``[S, A]``.
+
+    ``lhs = Q^pi(s,a) - V*(s)`` and ``rhs = alpha log pi*(a|s) - alpha D_pi(s,a)``.
+    """
     alpha = _check_alpha(alpha)
     optimal = soft_value_iteration(mdp, alpha)
     lhs = soft_policy_evaluation(mdp, pi, alpha).Q - optimal.V[:, None]
     rhs = alpha * np.log(optimal.pi) - alpha * sequential_kl(mdp, pi, optimal.pi)
-    return float(np.max(np.abs(lhs - rhs)))
+    return lhs, rhs
 
 
 def random_mdp(n_states: int, n_actions: int, gamma: float, rng: np.random.Generator) -> TabularMDP:

@@ -1,0 +1,101 @@
+"""The first cell of every lesson: is this machine ready, and how long will the notebook take?
+
+:func:`check_environment` compares the installed packages with the pins in
+``environment.txt``, renders one tiny MuJoCo scene headless when the lesson
+needs the simulator, and prints the profile and the expected run time. Anything
+missing raises an error that says what to run; a version that differs from its
+pin is only reported (the lab may still work, but its numbers were made with the pins).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import re
+from dataclasses import dataclass, field
+from importlib import metadata
+
+from labcore.paths import REPO_ROOT
+from labcore.profiles import current_profile
+
+ENVIRONMENT_FILE = REPO_ROOT / "environment.txt"
+_PIN = re.compile(r"^\s*([A-Za-z0-9_.\-]+)(\[[^\]]*\])?\s*==\s*([^\s;#]+)")
+
+
+def pinned_versions(path=None) -> dict[str, str]:
+    """``{distribution: version}`` for every ``name==version`` line of ``environment.txt`` (or ``path``)."""
+    pins = {}
+    for line in (path or ENVIRONMENT_FILE).read_text().splitlines():
+        match = _PIN.match(line)
+        if match:
+            pins[match.group(1)] = match.group(3)
+    return pins
+
+
+@dataclass
+class EnvironmentReport:
+    """What :func:`check_environment` found."""
+
+    profile: str
+    """The active ``LAB_PROFILE``."""
+    mismatched: dict[str, tuple[str, str]] = field(default_factory=dict)
+    """``{package: (pinned, installed)}`` where they differ."""
+    render_ok: bool | None = None
+    """Whether the headless test render drew something (``None``: not tried)."""
+
+
+def _test_render() -> None:
+    import mujoco
+    import numpy as np
+
+    model = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><light pos='0 0 2'/><geom type='sphere' size='0.2' rgba='0.9 0.3 0.2 1'/></worldbody></mujoco>")
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    with mujoco.Renderer(model, 48, 48) as renderer:
+        renderer.update_scene(data)
+        image = renderer.render()
+    if not np.any(image):
+        raise RuntimeError("the test render came back black")
+
+
+def check_environment(minutes: dict[str, float] | None = None, render: bool = False) -> EnvironmentReport:
+    """Check the pins, optionally render once headless, and print the profile with its expected minutes.
+
+    ``minutes`` maps a profile to the notebook's expected wall time on 2 CPU cores,
+    e.g. ``{"smoke": 1, "lab": 12}``.
+    """
+    profile = current_profile()
+    report = EnvironmentReport(profile)
+    missing = []
+    if ENVIRONMENT_FILE.exists():
+        for name, pinned in pinned_versions().items():
+            try:
+                installed = metadata.version(name)
+            except metadata.PackageNotFoundError:
+                missing.append(name)
+                continue
+            if installed.split("+")[0] != pinned.split("+")[0]:
+                report.mismatched[name] = (pinned, installed)
+    if missing:
+        raise ImportError(f"packages pinned in environment.txt are not installed: {', '.join(missing)}. "
+                          "From the top of the checkout run `make install` (or `make lab`), then restart the kernel.")
+    if render:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        try:
+            _test_render()
+        except Exception as error:
+            raise RuntimeError(f"MuJoCo cannot render headless ({type(error).__name__}: {error}). Set MUJOCO_GL=egl "
+                               "(or osmesa) before starting JupyterLab, and install the GPU/EGL or OSMesa libraries "
+                               "(on Debian: libegl1 or libosmesa6).") from error
+        report.render_ok = True
+    print(f"Python {platform.python_version()}, profile {profile!r} (set LAB_PROFILE=smoke|lab|paper before starting the kernel)")
+    if ENVIRONMENT_FILE.exists():
+        print("packages: all pins of environment.txt installed" + (
+            "" if not report.mismatched else "; differing from their pins: " + ", ".join(
+                f"{n} {i} (pinned {p})" for n, (p, i) in report.mismatched.items()) + " - numbers may differ from the committed ones"))
+    if render:
+        print(f"headless rendering works (MUJOCO_GL={os.environ['MUJOCO_GL']})")
+    if minutes and profile in minutes:
+        print(f"expected run time in this profile: about {minutes[profile]:g} min on 2 CPU cores")
+    return report

@@ -1,0 +1,95 @@
+"""The lab's recurring pictures, drawn one way everywhere: method names and colours, success bars, still frames.
+
+Notebooks 03-06 all show success rates with Wilson intervals and rows of
+still frames; the helpers live here so that a method has one name and one
+colour across the whole lab. Matplotlib only; nothing here knows how a
+policy was trained.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+METHOD_NAMES: dict[str, str] = {
+    "bc": "BC", "dpo": "DPO", "dpop_outside": "DPOP, outside", "dpop_inside": "DPOP, inside",
+    "rlhf_rwr": "RLHF + RWR", "rlhf_ppo": "RLHF + PPO",
+    "cpl": "CPL", "cpl_bc": "CPL+BC", "ppl": "PPL", "ppl_bc": "PPL+BC", "ppl_deterministic": "PPL-det.", "piql": "P-IQL",
+    "cpl_return": "CPL (return labels)", "ppl_return": "PPL (return labels)",
+}
+"""Display name of every method key the lab uses."""
+
+METHOD_COLOURS: dict[str, str] = {
+    "bc": "#3d405b", "dpo": "#e07a5f", "dpop_outside": "#81b29a", "dpop_inside": "#52796f",
+    "rlhf_rwr": "#f2cc8f", "rlhf_ppo": "#f4a261",
+    "cpl": "#e07a5f", "cpl_bc": "#f2cc8f", "ppl": "#81b29a", "ppl_bc": "#2a9d8f", "ppl_deterministic": "#a8dadc",
+    "piql": "#6d597a", "cpl_return": "#f4a9a0", "ppl_return": "#cfe8d5",
+}
+"""Colour of every method key (CPL's family warm, PPL's green, BC dark)."""
+
+
+def method_name(key: str) -> str:
+    """Display name of a method key (the key itself if the lab has none)."""
+    return METHOD_NAMES.get(key, key)
+
+
+def method_colour(key: str) -> str:
+    return METHOD_COLOURS.get(key, "0.5")
+
+
+def success_bars(ax, methods: Mapping[str, Mapping], title: str = "", order: Sequence[str] | None = None) -> None:
+    """Bars of ``methods[key]["success_rate"]`` with their ``ci95`` as error bars, named and coloured by method."""
+    names = list(order or methods)
+    missing = [n for n in names if n not in methods]
+    if missing:
+        raise KeyError(f"no result for {missing}; have {sorted(methods)}")
+    rates = np.array([methods[n]["success_rate"] for n in names], dtype=float)
+    err = np.array([[r - methods[n]["ci95"][0], methods[n]["ci95"][1] - r] for n, r in zip(names, rates)]).T
+    ax.bar(range(len(names)), rates, yerr=err, capsize=3, color=[method_colour(n) for n in names])
+    ax.set_xticks(range(len(names)), [method_name(n) for n in names], rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success (Wilson 95%)")
+    if title:
+        ax.set_title(title, fontsize=10)
+
+
+def still_frame_grid(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[int], title: str,
+                     save_as: str | Path | None = None, display: bool = True) -> bytes:
+    """Rows of still frames (``{row name: [image per step]}``) as one JPEG; shown inline, optionally saved.
+
+    JPEG, because these are renders: about a fifth of a PNG's size, which keeps notebooks small.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(rows), len(steps), figsize=(2.6 * len(steps), 2.0 * len(rows)), squeeze=False)
+    for r, (name, images) in enumerate(rows.items()):
+        if len(images) != len(steps):
+            raise ValueError(f"row {name!r} has {len(images)} frames for {len(steps)} steps")
+        for c, (image, step) in enumerate(zip(images, steps)):
+            ax = axes[r, c]
+            ax.imshow(image)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"step {step}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel(name, fontsize=9)
+    fig.suptitle(title, y=1.0)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="jpeg", dpi=80, bbox_inches="tight", pil_kwargs={"quality": 80})
+    plt.close(fig)
+    data = buffer.getvalue()
+    if save_as is not None:
+        from labcore.atomic import atomic_path
+
+        with atomic_path(save_as) as tmp:
+            tmp.write_bytes(data)
+    if display:
+        from IPython.display import Image, display as show
+
+        show(Image(data, format="jpeg"))
+    return data
