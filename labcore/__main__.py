@@ -9,6 +9,14 @@ import sys
 from labcore.atomic import write_json_atomic
 
 
+def recorded_command(prefix: str = "python -m labcore") -> str:
+    """The command line as a result file records it: file paths inside the checkout made relative to it."""
+    from labcore.paths import display_path
+
+    parts = [display_path(a) if ("/" in a and not a.startswith("-") and (a.startswith("/") or a.startswith("."))) else a for a in sys.argv[1:]]
+    return " ".join([prefix] + parts)
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
     from labcore.datasets import save_dataset
     from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
@@ -22,7 +30,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     episodes = run_jobs(jobs, specs, workers=args.workers, desc="collect")
     policy_ids = [next(ep.policy_id for ep in episodes if ep.job.policy_index == k) for k in range(len(specs))]
     record = {"kind": "collect", "env_id": args.env, "policy_ids": policy_ids, "policy_specs": [vars(s) for s in specs],
-              "seed": args.seed, "max_episode_steps": args.max_steps, "command": " ".join(["python -m labcore"] + sys.argv[1:])}
+              "seed": args.seed, "max_episode_steps": args.max_steps, "command": recorded_command()}
     out = save_dataset(args.out, episodes, record, overwrite=args.overwrite)
     for k, pid in enumerate(policy_ids):
         own = [ep.succeeded for ep in episodes if ep.job.policy_index == k]
@@ -98,7 +106,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
         raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, ppl-metaworld.")
-    result["command"] = " ".join(["python -m labcore"] + sys.argv[1:])
+    result["command"] = recorded_command()
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
     return 0

@@ -55,3 +55,14 @@ def test_reproduce_robosuite_refuses_other_tasks(capsys):
 
     assert main(["reproduce", "robosuite-dpo", "--task", "Stack", "--profile", "smoke", "--out", "unused.json"]) == 2
     assert "Lift only" in capsys.readouterr().err
+
+
+def test_recorded_commands_carry_no_machine_paths(monkeypatch):
+    import sys
+
+    from labcore.__main__ import recorded_command
+    from labcore.paths import REPO_ROOT
+
+    out = str(REPO_ROOT / "assets" / "results" / "x.json")
+    monkeypatch.setattr(sys, "argv", ["labcore", "reproduce", "ppl-study", "--out", out, "--task", "bin-picking-v3"])
+    assert recorded_command() == "python -m labcore reproduce ppl-study --out assets/results/x.json --task bin-picking-v3"
