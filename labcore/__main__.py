@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 import sys
 
@@ -13,8 +14,7 @@ def recorded_command(prefix: str = "python -m labcore") -> str:
     """The command line as a result file records it: file paths inside the checkout made relative to it."""
     from labcore.paths import display_path
 
-    parts = [display_path(a) if ("/" in a and not a.startswith("-") and (a.startswith("/") or a.startswith("."))) else a for a in sys.argv[1:]]
-    return " ".join([prefix] + parts)
+    return " ".join([prefix] + [display_path(a) if os.path.isabs(a) else a for a in sys.argv[1:]])
 
 
 def cmd_collect(args: argparse.Namespace) -> int:

@@ -27,14 +27,17 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import nbformat
+import yaml
 
 from labcore.paths import REPO_ROOT
 
@@ -54,8 +57,7 @@ def _otter() -> list[str]:
     except ImportError as error:
         raise ImportError("otter-grader is not installed; it is pinned in environment.txt: run `make install` "
                           "(or `pip install -r environment.txt`).") from error
-    return [str(Path(sys.executable).with_name("otter"))] if Path(sys.executable).with_name("otter").exists() else [
-        sys.executable, "-m", "otter"]
+    return [sys.executable, "-m", "otter"]
 
 
 def is_master_notebook(path: Path) -> bool:
@@ -85,7 +87,6 @@ def questions(path: Path, manual: bool = False) -> dict[str, float]:
     for cell in nb.cells:
         text = _config_text(cell)
         if text.startswith("# BEGIN QUESTION"):
-            import yaml
             config = yaml.safe_load(text[len("# BEGIN QUESTION"):]) or {}
             if "name" not in config:
                 raise ValueError(f"{path.name}: a BEGIN QUESTION cell has no name: {text!r}")
@@ -126,7 +127,6 @@ def build(notebook: Path, out_root: Path = ASSIGNMENTS_DIR, timeout_s: float = 3
         raise ValueError(f"{notebook.name} has no ASSIGNMENT CONFIG cell, so it has no graded questions.")
     out = Path(out_root).resolve() / notebook.stem
     if out.exists():
-        import shutil
         shutil.rmtree(out)
     # --no-run-tests: the two-way check below grades the solution itself, with a timeout.
     result = _run(_otter() + ["assign", "--no-run-tests", "--no-pdfs", str(notebook), str(out)], notebook.parent, timeout_s,
@@ -209,8 +209,6 @@ def two_way_check(notebook: Path, out_root: Path = ASSIGNMENTS_DIR, timeout_s: f
     declared = questions(notebook)
     built = build(notebook, out_root)
     # the two gradings are independent subprocesses, mostly on one core each: run them side by side
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(max_workers=2) as pool:
         solution_job = pool.submit(grade, built.solution, built.autograder, timeout_s)
         student_job = pool.submit(grade, built.student, built.autograder, timeout_s, True)

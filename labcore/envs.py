@@ -69,6 +69,8 @@ class UnknownEnvironmentError(ValueError):
 
 
 def _require(module: str, package: str):
+    if module == "robosuite":
+        _drop_macro_notice()
     try:
         return __import__(module)
     except ImportError as err:  # pragma: no cover - depends on the installation
@@ -184,6 +186,7 @@ class RobosuiteEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, task: str, horizon: int):
+        _drop_macro_notice()
         import robosuite
 
         self._task = task
@@ -240,6 +243,22 @@ def _global_numpy_seed(seed: int | None):
         yield
     finally:
         np.random.set_state(state)
+
+
+def _drop_macro_notice() -> None:
+    """Robosuite warns *at import* that it has no private macro file and prints its install path
+    (a machine path in every notebook that imports it); the notice asks for an optional setup
+    step the lab does not need. A filter on robosuite's logger, installed before the import, drops
+    exactly those records from ``robosuite/macros.py``; every other warning still shows."""
+    import logging
+
+    logger = logging.getLogger("robosuite_logs")
+    if not any(getattr(f, "_lab_macro_notice", False) for f in logger.filters):
+        def keep(record: logging.LogRecord) -> bool:
+            return not record.pathname.replace("\\", "/").endswith("robosuite/macros.py")
+
+        keep._lab_macro_notice = True
+        logger.addFilter(keep)
 
 
 @contextlib.contextmanager

@@ -95,6 +95,18 @@ def return_labels(returns: np.ndarray) -> np.ndarray:
     return np.where(returns[:, 0] > returns[:, 1], 1.0, np.where(returns[:, 0] < returns[:, 1], 0.0, 0.5))
 
 
+def myopic_return(rewards: np.ndarray, myopic_gamma: float) -> np.ndarray:
+    """The return a myopic teacher sees, ``sum_t myopic_gamma^(H-1-t) r_t`` over the last axis: ``[..., H]`` -> ``[...]``."""
+    rewards = np.asarray(rewards, dtype=np.float64)
+    H = rewards.shape[-1]
+    return (rewards * myopic_gamma ** (H - 1 - np.arange(H))).sum(-1)
+
+
+def stochastic_preference_probability(return_a, return_b, beta: float, scale: float) -> np.ndarray:
+    """The stochastic teacher's ``P(a preferred) = sigmoid(beta (R_a - R_b) / scale)`` (arrays broadcast)."""
+    return expit(beta * (np.asarray(return_a, dtype=np.float64) - np.asarray(return_b, dtype=np.float64)) / scale)
+
+
 @dataclass(frozen=True)
 class Teacher:
     """A B-Pref scripted teacher; the defaults are the oracle."""
@@ -126,14 +138,12 @@ class Teacher:
         rewards = np.asarray(rewards, dtype=np.float64)
         if rewards.ndim != 3 or rewards.shape[1] != 2:
             raise ValueError(f"rewards must be [pairs, 2, steps]; got {rewards.shape}.")
-        H = rewards.shape[2]
-        weights = self.myopic_gamma ** (H - 1 - np.arange(H))
-        R = (rewards * weights).sum(-1)  # [P, 2]
+        R = myopic_return(rewards, self.myopic_gamma)  # [P, 2]
         scale = np.mean(np.abs(R)) or 1.0
         if np.isinf(self.beta):
             labels = return_labels(R)
         else:
-            labels = (rng.random(len(R)) < expit(self.beta * (R[:, 0] - R[:, 1]) / scale)).astype(np.float64)
+            labels = (rng.random(len(R)) < stochastic_preference_probability(R[:, 0], R[:, 1], self.beta, scale)).astype(np.float64)
         flip = rng.random(len(R)) < self.mistake
         labels = np.where(flip, 1.0 - labels, labels)
         labels = np.where(np.abs(R[:, 0] - R[:, 1]) < self.equal_fraction * scale, 0.5, labels)

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from labcore.ppl_study import STUDY_METHODS, StudyScale, run_ppl_study
 from labcore.profiles import PROFILES
 from labcore.reproduce import ReproduceScale, reproduce_dpo
@@ -75,3 +77,16 @@ def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = N
         result["timings_s"] = dict(result["timings_s"], **{f"study/{k}": v for k, v in study["timings_s"].items()})
         result["total_s"] = float(sum(result["timings_s"].values()))
     return result
+
+
+LIFT_TABLE_HEIGHT = 0.8
+"""Height of Lift's table top in metres; robosuite counts the task solved while the cube is 4 cm above it."""
+
+
+def first_lift_step(cube_height: np.ndarray, table_height: float = LIFT_TABLE_HEIGHT, clearance: float = 0.04) -> int:
+    """First step with ``cube_height[t] > table_height + clearance`` (``cube_height: [T]``), or ``-1`` if none."""
+    cube_height = np.asarray(cube_height, dtype=np.float64)
+    if cube_height.ndim != 1 or np.isnan(cube_height).any():
+        raise ValueError(f"cube_height must be a 1-D array without NaNs; got shape {cube_height.shape}.")
+    above = np.flatnonzero(cube_height > table_height + clearance)
+    return int(above[0]) if len(above) else -1

@@ -116,6 +116,21 @@ def ppl_score(logp_steps: torch.Tensor, kl_steps: torch.Tensor, alpha: float, ga
     return _masked_sum(discount * alpha * (logp_steps - lookahead_kl(kl_steps, gamma, horizon)), mask)
 
 
+def ppl_deterministic_score(logp_steps: torch.Tensor, alpha: float, gamma: float, horizon: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """PPL-deterministic's score: :func:`ppl_score` with each step's KL estimate ``-log pi(a_t|s_t)`` (a Dirac label
+    at the recorded action, whose constant log-density drops out of every comparison); ``[B, T]`` -> ``[B]``."""
+    return ppl_score(logp_steps, -logp_steps, alpha, gamma, horizon, mask)
+
+
+def ppl_pair_loss(
+    logp_a_steps: torch.Tensor, logp_b_steps: torch.Tensor, kl_a_steps: torch.Tensor, kl_b_steps: torch.Tensor, y: torch.Tensor,
+    alpha: float, gamma: float, horizon: int, bias: float,
+) -> torch.Tensor:
+    """PPL on a pair with a soft target (notebook 04): :func:`biased_preference_loss` of the two :func:`ppl_score` s; ``[B, T]`` x 4, ``y [B]`` -> ``[B]``."""
+    return biased_preference_loss(ppl_score(logp_a_steps, kl_a_steps, alpha, gamma, horizon),
+                                  ppl_score(logp_b_steps, kl_b_steps, alpha, gamma, horizon), y, bias)
+
+
 def ppl_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, kl_w_steps: torch.Tensor, kl_l_steps: torch.Tensor,
     alpha: float, gamma: float, horizon: int, contrastive_bias: float = 1.0,

@@ -290,6 +290,15 @@ class EvaluationResult:
         return {"success_rate": self.success_rate, "ci95": list(self.ci95), "episodes": self.episodes, "mean_return": self.mean_return}
 
 
+def share_at_limits(actions: np.ndarray, tolerance: float = 1e-3) -> float:
+    """Share of the entries of ``actions: [T, d]`` with ``|a| >= 1 - tolerance``: commands pinned at the action box's edge."""
+    actions = np.asarray(actions, dtype=np.float64)
+    if actions.ndim != 2 or np.isnan(actions).any():
+        raise ValueError(f"actions must be a [T, d] array without NaNs; got shape {actions.shape}"
+                         + (" with NaNs" if actions.size and np.isnan(actions).any() else "") + ".")
+    return float(np.mean(np.abs(actions) >= 1 - tolerance))
+
+
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
     """Wilson score interval for a binomial proportion (``scipy.stats.binomtest``)."""
     from scipy.stats import binomtest

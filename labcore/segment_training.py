@@ -144,9 +144,8 @@ def segment_scores(
         return cfg.beta * (logp.mean(-1) - ref.mean(-1)), logp
     if m in ("ppl", "ppl_bc"):
         kl = obj.kl_one_sample(gather_windows(data.behaviour_log_prob, episodes, start, length), logp)
-    else:  # ppl_deterministic: a Dirac label at each action, whose constant log-density drops out
-        kl = -logp
-    return obj.ppl_score(logp, kl, cfg.alpha, cfg.gamma, cfg.horizon), logp
+        return obj.ppl_score(logp, kl, cfg.alpha, cfg.gamma, cfg.horizon), logp
+    return obj.ppl_deterministic_score(logp, cfg.alpha, cfg.gamma, cfg.horizon), logp
 
 
 def pair_batch_loss(policy, data, pool: SegmentPool, a: np.ndarray, b: np.ndarray, y: np.ndarray, cfg: SegmentTrainingConfig,

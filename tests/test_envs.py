@@ -90,3 +90,14 @@ def test_dmc_point_mass():
     assert a.shape[1] == 4
     model, data = mujoco_handles(env)
     assert model.nq == 2
+
+
+def test_robosuite_import_prints_no_machine_path():
+    """Robosuite's import-time macro notice (its install path) is dropped; the lab needs no private macros."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", "from labcore.envs import make_env; make_env('robosuite/Lift', max_episode_steps=5)"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "setup_macros" not in run.stderr + run.stdout and "site-packages" not in run.stderr + run.stdout

@@ -66,3 +66,28 @@ def test_recorded_commands_carry_no_machine_paths(monkeypatch):
     out = str(REPO_ROOT / "assets" / "results" / "x.json")
     monkeypatch.setattr(sys, "argv", ["labcore", "reproduce", "ppl-study", "--out", out, "--task", "bin-picking-v3"])
     assert recorded_command() == "python -m labcore reproduce ppl-study --out assets/results/x.json --task bin-picking-v3"
+
+
+def test_share_at_limits_by_hand_and_on_bad_input():
+    import numpy as np
+    import pytest
+
+    from labcore.rollouts import share_at_limits
+
+    assert share_at_limits(np.array([[1.0, 0.0], [-0.9995, 0.5]])) == 0.5
+    assert share_at_limits(np.array([[0.6, 0.0]]), tolerance=0.5) == 0.5
+    for bad in (np.zeros(4), np.array([[np.nan, 0.0]])):
+        with pytest.raises(ValueError, match="NaN"):
+            share_at_limits(bad)
+
+
+def test_first_lift_step_by_hand_and_on_bad_input():
+    import numpy as np
+    import pytest
+
+    from labcore.lift import first_lift_step
+
+    assert first_lift_step(np.array([0.82, 0.84, 0.8401, 0.9])) == 2
+    assert first_lift_step(np.full(10, 0.82)) == -1
+    with pytest.raises(ValueError, match="1-D"):
+        first_lift_step(np.zeros((2, 2)))

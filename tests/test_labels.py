@@ -94,3 +94,12 @@ def test_segment_sampling():
             np.testing.assert_array_equal(seg.rewards[k, side], eps[e].rewards[s:s + 8])
     pairs = seg.to_pairs(eps, np.ones(50))
     assert all(p.end_a - p.start_a == 8 for p in pairs)
+
+
+def test_myopic_return_and_stochastic_probability_by_hand():
+    from labcore.labels import myopic_return, stochastic_preference_probability
+
+    assert myopic_return(np.array([1.0, 2.0, 4.0]), 0.5) == pytest.approx(0.25 * 1 + 0.5 * 2 + 4)
+    np.testing.assert_allclose(myopic_return(np.ones((2, 2, 3)), 1.0), np.full((2, 2), 3.0))
+    assert stochastic_preference_probability(2.0, 1.0, 3.0, 2.0) == pytest.approx(1 / (1 + np.exp(-1.5)))
+    assert stochastic_preference_probability(1.0, 1.0, 7.0, 0.3) == pytest.approx(0.5)

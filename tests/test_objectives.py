@@ -147,3 +147,15 @@ def test_ppl_conservative_bias_by_hand():
     biased = obj.ppl_loss(logp_w, logp_l, kl_w, kl_l, alpha, gamma, 1, contrastive_bias=0.5)
     assert plain.item() == pytest.approx(math.log1p(math.exp(-(S_w - S_l))), rel=1e-6)
     assert biased.item() == pytest.approx(math.log1p(math.exp(-(S_w - 0.5 * S_l))), rel=1e-6)
+
+
+def test_ppl_pair_loss_and_deterministic_score_by_hand():
+    # one step per segment: no look-ahead inside the segment, so S = alpha log pi
+    la, lb = torch.tensor([[-1.0]]), torch.tensor([[-3.0]])
+    zero = torch.zeros(1, 1)
+    y = torch.tensor([0.75])
+    expected = 0.75 * math.log1p(math.exp(-(-0.5 + 0.5 * 1.5))) + 0.25 * math.log1p(math.exp(-(-1.5 + 0.5 * 0.5)))
+    assert obj.ppl_pair_loss(la, lb, zero, zero, y, 0.5, 0.9, 1, 0.5).item() == pytest.approx(expected)
+    # L = 1: every step after the first counts twice
+    logp = torch.tensor([[-1.0, -2.0, -4.0]])
+    assert obj.ppl_deterministic_score(logp, 0.1, 0.5, 1).item() == pytest.approx(0.1 * (-1 + 2 * (0.5 * -2 + 0.25 * -4)))
