@@ -20,8 +20,12 @@ $(STAMP): environment.txt pyproject.toml
 	$(BIN)/python -m pip install --disable-pip-version-check -q --no-deps -e .
 	@touch $@
 
+# Rooted at the checkout, so runs/ (recordings, datasets) and assets/ are in the file browser; opens on lesson 01.
+# --allow-root only when started as root (containers), where JupyterLab refuses to start without it.
+LAB_FLAGS ?= --ServerApp.root_dir=$(CURDIR) $(if $(filter 0,$(shell id -u)),--allow-root)
+
 lab: install
-	$(BIN)/jupyter lab notebooks/
+	$(BIN)/jupyter lab $(LAB_FLAGS) notebooks/01_likelihood_mismatch_and_regret.ipynb
 
 test: install
 	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest

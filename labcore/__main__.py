@@ -17,10 +17,24 @@ def recorded_command(prefix: str = "python -m labcore") -> str:
     return " ".join([prefix] + [display_path(a) if os.path.isabs(a) else a for a in sys.argv[1:]])
 
 
+def collection_kind(policy: str, noises: list[float] | None) -> str:
+    """A dataset kind for a Minari id: ``scripted``, ``scripted-noise0_3``, ``bc-noise0_1-0_5`` (checkpoint ``bc.pt``)."""
+    import re
+
+    name = "scripted" if policy == "scripted" else re.sub(r"[^-_\w]", "_", Path(policy).stem)
+    return name + ("-noise" + "-".join(f"{n:g}".replace(".", "_") for n in noises) if noises else "")
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
-    from labcore.datasets import save_dataset
+    from labcore.datasets import check_can_write_dataset, default_dataset_dir, minari_dataset_id, save_dataset
+    from labcore.paths import display_path
     from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
 
+    if args.out is None:
+        args.out = default_dataset_dir(args.env, collection_kind(args.policy, args.noise))
+    # everything that can refuse the output is checked before the first episode, not after the last
+    minari_dataset_id(args.out)
+    check_can_write_dataset(args.out, args.overwrite)
     noises = args.noise if args.noise else [None]
     specs = [PolicySpec.parse(args.policy, n) for n in noises]
     # several noise levels make a heterogeneous dataset: episodes alternate between the behaviour policies
@@ -35,7 +49,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     for k, pid in enumerate(policy_ids):
         own = [ep.succeeded for ep in episodes if ep.job.policy_index == k]
         print(f"  {pid}: {len(own)} episodes, success rate {sum(own) / len(own):.1%}")
-    print(f"wrote {out} ({len(episodes)} episodes)")
+    print(f"wrote {display_path(out)} ({len(episodes)} episodes; Minari id {minari_dataset_id(out)})")
     return 0
 
 
@@ -165,7 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gaussian action noise std (scripted default 0; checkpoint default: its own std); several values mix behaviour policies")
     p.add_argument("--episodes", type=int, required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--out", default=None,
+                   help="dataset folder to create, named like NAME-v0 (a Minari id ends in a version); default "
+                        "runs/datasets/<env>/<policy>[-noise<std>]-v0, whose Minari id names environment, policy and version")
     p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--overwrite", action="store_true")
@@ -249,9 +265,17 @@ def main(argv: list[str] | None = None) -> int:
         from labcore.profiles import current_profile
 
         args.profile = current_profile()
+    from labcore.parallel import raise_keyboard_interrupt_on_sigterm
+
+    raise_keyboard_interrupt_on_sigterm()  # `kill PID` stops workers and writes nothing, like Ctrl-C
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"interrupted: `{args.command}` stopped; no result file was written (outputs are only ever renamed into place when complete).",
+              file=sys.stderr)
+        return 130
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as err:
+        # DatasetError and CheckpointError are ValueErrors whose message names the file and the fix
         print(f"error: {err}", file=sys.stderr)
         return 2
 

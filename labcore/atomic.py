@@ -1,4 +1,5 @@
-"""Writing files so that a crash never leaves a half-written one: a temporary file beside the target, then a rename."""
+"""Writing files so that a crash never leaves a half-written one (a temporary file beside the target, then a rename),
+and reading JSON files from outside with an error that names the file instead of a parser traceback."""
 
 from __future__ import annotations
 
@@ -40,3 +41,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+def read_json_object(path: str | os.PathLike, fix: str) -> dict:
+    """The JSON object in ``path``; a damaged or non-object file raises ``ValueError`` naming it and ``fix``."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err}); {fix}") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: expected a JSON object, found {type(record).__name__}; {fix}")
+    return record

@@ -13,6 +13,17 @@ Each Minari episode stores observations ``[T+1]``, the executed actions
 ``sampled_action``, ``action_mean`` and ``action_std``, plus the episode's
 ``goal``, ``benchmark_seed`` and ``seed``, repeated per step.
 
+Each folder is also a Minari dataset that Minari's own API recognises: its id
+is the folder's path under the runs directory (``runs/`` or ``$LAB_RUNS_DIR``),
+for example ``datasets/metaworld/bin-picking-v3/scripted-v0`` for the folder
+:func:`default_dataset_dir` gives, so with ``MINARI_DATASETS_PATH=runs``
+``minari list local`` lists it and ``minari.load_dataset(id)`` opens it; a folder
+outside the runs directory has its own name as id (open it with
+``MINARI_DATASETS_PATH`` set to the folder above). Minari ids end in a version,
+so a dataset folder's name must too (``demos-v0``). The environment spec is
+stored as well (:func:`labcore.envs.gymnasium_spec`), so
+``MinariDataset.recover_environment()`` builds the lab's environment.
+
 Writes go to a temporary folder beside ``DIR`` that is renamed into place at
 the end, so an interrupted collection never leaves a half-written dataset.
 Loading checks every field and raises :class:`DatasetError` naming the
@@ -25,6 +36,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -36,7 +48,8 @@ import numpy as np
 
 import labcore
 from labcore.atomic import atomic_path
-from labcore.envs import EnvSpec
+from labcore.envs import EnvSpec, check_env_id, gymnasium_spec
+from labcore.paths import runs_dir, runs_root
 from labcore.rollouts import Episode, EpisodeJob
 
 PAIR_COLUMNS = ("episode_a", "start_a", "end_a", "episode_b", "start_b", "end_b", "label")
@@ -74,10 +87,42 @@ class PolicyLabelledDataset:
         return list(self.collection["policy_ids"])
 
 
-def _atomic_dir(out_dir: Path, overwrite: bool):
+_DATASET_NAME = re.compile(r"[-_\w]+-v\d+")
+_NAMESPACE_PART = re.compile(r"[-_\w]+")
+
+
+def default_dataset_dir(env_id: str, kind: str, version: int = 0) -> Path:
+    """``runs/datasets/<env_id>/<kind>-v<version>``: a folder whose Minari id names environment, kind and version."""
+    check_env_id(env_id)
+    if not _NAMESPACE_PART.fullmatch(kind):
+        raise ValueError(f"dataset kind {kind!r} may hold only letters, digits, '-' and '_' (it becomes part of a Minari id).")
+    return runs_dir("datasets", *env_id.split("/")) / f"{kind}-v{int(version)}"
+
+
+def minari_dataset_id(out_dir: str | os.PathLike) -> str:
+    """The Minari id of the dataset folder ``out_dir``: its path under the runs directory, else its name."""
+    out_dir = Path(out_dir).resolve()
+    if not _DATASET_NAME.fullmatch(out_dir.name):
+        suggestion = re.sub(r"[^-_\w]", "_", out_dir.name) + "-v0"
+        raise ValueError(f"dataset folder {out_dir.name!r} must be named like 'demos-v0': Minari ids end in a version "
+                         f"and hold only letters, digits, '-' and '_'; e.g. {out_dir.with_name(suggestion)}.")
+    try:
+        parts = out_dir.relative_to(runs_root().resolve()).parts
+    except ValueError:
+        return out_dir.name
+    return "/".join(parts) if all(_NAMESPACE_PART.fullmatch(p) for p in parts) else out_dir.name
+
+
+def check_can_write_dataset(out_dir: str | os.PathLike, overwrite: bool = False) -> None:
+    """Raise ``FileExistsError`` if ``out_dir`` exists and may not be replaced (checked before collecting anything)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir} already exists; choose another --out or pass overwrite=True.")
+        raise FileExistsError(f"{out_dir} already exists; choose another --out or pass --overwrite (overwrite=True).")
+
+
+def _atomic_dir(out_dir: Path, overwrite: bool):
+    out_dir = Path(out_dir)
+    check_can_write_dataset(out_dir, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
     tmp.chmod(0o755)  # mkdtemp makes it private; a dataset folder should be readable like any other
@@ -136,6 +181,11 @@ def save_dataset(
         if key not in collection:
             raise ValueError(f"collection record needs {key!r}.")
     out_dir = Path(out_dir).resolve()  # Minari needs an absolute root
+    dataset_id = minari_dataset_id(out_dir)
+    check_env_id(collection["env_id"])
+    first = episodes[0].job.env
+    env_spec = gymnasium_spec(EnvSpec(collection["env_id"], goal=first.goal, benchmark_seed=first.benchmark_seed,
+                                      max_episode_steps=int(collection.get("max_episode_steps", first.max_episode_steps))))
     tmp = _atomic_dir(out_dir, overwrite)
     try:
         obs_dim, act_dim = episodes[0].observations.shape[1], episodes[0].actions.shape[1]
@@ -146,7 +196,7 @@ def save_dataset(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # Minari nags about optional metadata fields
                 minari.create_dataset_from_buffers(
-                    "labcore/dataset-v0", [_episode_buffer(ep, i) for i, ep in enumerate(episodes)],
+                    dataset_id, [_episode_buffer(ep, i) for i, ep in enumerate(episodes)], env=env_spec,
                     observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64),
                     action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
                     algorithm_name=str(collection.get("kind", "collection")), author="labcore",
@@ -157,9 +207,9 @@ def save_dataset(
                 os.environ.pop("MINARI_DATASETS_PATH", None)
             else:
                 os.environ["MINARI_DATASETS_PATH"] = old
-        os.replace(minari_root / "labcore" / "dataset-v0" / "data", tmp / "data")
+        os.replace(minari_root.joinpath(*dataset_id.split("/")) / "data", tmp / "data")
         shutil.rmtree(minari_root)
-        record = dict(collection, labcore_version=labcore.__version__, episodes=len(episodes), steps=int(sum(len(e) for e in episodes)))
+        record = dict(collection, minari_dataset_id=dataset_id, labcore_version=labcore.__version__, episodes=len(episodes), steps=int(sum(len(e) for e in episodes)))
         (tmp / "collection.json").write_text(json.dumps(record, indent=2, default=str))
         if pairs is not None:
             write_pairs(tmp / "pairs.csv", pairs)
@@ -234,47 +284,88 @@ def _check_episode(ep_data, where: str, obs_dim: int | None) -> None:
         raise _fail(where, f"observations have {ep_data.observations.shape[1]} features, the dataset declares {obs_dim}")
 
 
+_RECOLLECT = "the file is damaged or not the lab's; collect the dataset again with `python -m labcore collect ... --overwrite`"
+
+
+def _read_collection(path: Path) -> dict:
+    file = path / "collection.json"
+    try:
+        collection = json.loads(file.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise _fail(str(file), f"not valid JSON ({err}); {_RECOLLECT}") from None
+    if not isinstance(collection, dict):
+        raise _fail(str(file), f"must hold a JSON object, found {type(collection).__name__}; {_RECOLLECT}")
+    policy_ids = collection.get("policy_ids")
+    if not isinstance(policy_ids, list) or not policy_ids:
+        raise _fail(str(file), f"needs a non-empty list 'policy_ids'; {_RECOLLECT}")
+    if not isinstance(collection.get("env_id"), str):
+        raise _fail(str(file), f"needs the environment id 'env_id'; {_RECOLLECT}")
+    return collection
+
+
 def load_dataset(path: str | os.PathLike) -> PolicyLabelledDataset:
-    """Read a folder written by :func:`save_dataset`, checking every field."""
+    """Read a folder written by :func:`save_dataset`, checking every field.
+
+    Any damage (a truncated or corrupted HDF5 file, malformed JSON or CSV, a
+    missing field) raises :class:`DatasetError` naming the file, never a raw
+    h5py or JSON traceback; nothing in the folder is changed.
+    """
     import minari
 
     path = Path(path)
     if not (path / "data" / "main_data.hdf5").is_file() or not (path / "collection.json").is_file():
         raise DatasetError(f"{path} is not a labcore dataset folder (needs data/main_data.hdf5 and collection.json); create one with `python -m labcore collect`.")
-    collection = json.loads((path / "collection.json").read_text())
-    policy_ids = collection.get("policy_ids")
-    if not isinstance(policy_ids, list) or not policy_ids:
-        raise _fail(str(path / "collection.json"), "needs a non-empty list 'policy_ids'")
-    data = minari.MinariDataset(path / "data")
-    obs_dim = data.observation_space.shape[0]
+    collection = _read_collection(path)
+    hdf5 = path / "data" / "main_data.hdf5"
     episodes = []
-    for k, ep in enumerate(data.iterate_episodes()):
-        where = f"{path} episode {ep.id}"
-        _check_episode(ep, where, obs_dim)
-        info = ep.infos
-        index = int(info["policy_index"][0])
-        if not np.all(info["policy_index"] == index) or not (0 <= index < len(policy_ids)):
-            raise _fail(where, f"policy_index must be constant and within 0..{len(policy_ids) - 1}")
-        env = EnvSpec(collection["env_id"], goal=int(info["goal"][0]), benchmark_seed=int(info["benchmark_seed"][0]),
-                      max_episode_steps=int(collection.get("max_episode_steps", 150)))
-        job = EpisodeJob(env, seed=int(info["seed"][0]), policy_index=index, deterministic=bool(info["deterministic"][0]))
-        episodes.append(Episode(
-            observations=np.asarray(ep.observations, np.float64), actions=np.asarray(ep.actions, np.float64),
-            sampled_actions=np.asarray(info["sampled_action"]), action_mean=np.asarray(info["action_mean"]),
-            action_std=np.asarray(info["action_std"]), log_prob=np.asarray(info["log_prob"]),
-            rewards=np.asarray(ep.rewards, np.float64), terminations=np.asarray(ep.terminations, bool),
-            truncations=np.asarray(ep.truncations, bool), success=np.asarray(info["success"], bool),
-            policy_id=policy_ids[index], job=job, episode_id=int(ep.id),
-        ))
+    try:
+        data = minari.MinariDataset(path / "data")
+        obs_dim = data.observation_space.shape[0]
+        for ep in data.iterate_episodes():
+            where = f"{path} episode {ep.id}"
+            _check_episode(ep, where, obs_dim)
+            episodes.append(_episode_from_minari(ep, collection, where))
+    except DatasetError:
+        raise
+    except Exception as err:  # noqa: BLE001 - h5py raises OSError, KeyError or ValueError; Minari TypeError or JSON errors
+        raise _fail(str(hdf5), f"could not be read as a Minari dataset ({type(err).__name__}: {err}); {_RECOLLECT}") from None
+    if not episodes:
+        raise _fail(str(hdf5), f"holds no episodes; {_RECOLLECT}")
     pairs = read_pairs(path / "pairs.csv", episodes) if (path / "pairs.csv").exists() else []
     return PolicyLabelledDataset(episodes=episodes, collection=collection, pairs=pairs)
+
+
+def _episode_from_minari(ep, collection: dict, where: str) -> Episode:
+    policy_ids = collection["policy_ids"]
+    info = ep.infos
+    index = int(info["policy_index"][0])
+    if not np.all(info["policy_index"] == index) or not (0 <= index < len(policy_ids)):
+        raise _fail(where, f"policy_index must be constant and within 0..{len(policy_ids) - 1}")
+    env = EnvSpec(collection["env_id"], goal=int(info["goal"][0]), benchmark_seed=int(info["benchmark_seed"][0]),
+                  max_episode_steps=int(collection.get("max_episode_steps", 150)))
+    job = EpisodeJob(env, seed=int(info["seed"][0]), policy_index=index, deterministic=bool(info["deterministic"][0]))
+    return Episode(
+        observations=np.asarray(ep.observations, np.float64), actions=np.asarray(ep.actions, np.float64),
+        sampled_actions=np.asarray(info["sampled_action"]), action_mean=np.asarray(info["action_mean"]),
+        action_std=np.asarray(info["action_std"]), log_prob=np.asarray(info["log_prob"]),
+        rewards=np.asarray(ep.rewards, np.float64), terminations=np.asarray(ep.terminations, bool),
+        truncations=np.asarray(ep.truncations, bool), success=np.asarray(info["success"], bool),
+        policy_id=policy_ids[index], job=job, episode_id=int(ep.id),
+    )
 
 
 def read_pairs(path: str | os.PathLike, episodes: list[Episode]) -> list[PreferencePair]:
     """Read and check a pairs table against the episodes it references."""
     lengths = {ep.episode_id: len(ep) for ep in episodes}
+    try:
+        return _read_pair_rows(path, lengths)
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise _fail(str(path), f"is not a readable CSV table ({type(err).__name__}: {err}); write it with labcore.datasets.write_pairs") from None
+
+
+def _read_pair_rows(path: str | os.PathLike, lengths: dict[int, int]) -> list[PreferencePair]:
     pairs = []
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8") as f:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None or tuple(header) != PAIR_COLUMNS:

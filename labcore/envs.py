@@ -329,6 +329,21 @@ def set_goal(env: gym.Env, spec: EnvSpec) -> None:
         env.unwrapped.set_task(_metaworld_benchmark(task, int(spec.benchmark_seed)).train_tasks[spec.goal])
 
 
+def gymnasium_spec(spec: EnvSpec) -> gym.envs.registration.EnvSpec:
+    """The Gymnasium spec that rebuilds ``spec``'s environment with ``gym.make(spec)`` (no registration needed).
+
+    Its entry point is :func:`make_env`, its kwargs ``spec``'s fields; Minari stores
+    it with a dataset, so ``MinariDataset.recover_environment()`` returns the
+    lab's environment. The time limit is already inside :func:`make_env`, and the
+    environment checker is off because the lab's environments are tested here.
+    """
+    return gym.envs.registration.EnvSpec(
+        id=spec.env_id, entry_point="labcore.envs:make_env", disable_env_checker=True, order_enforce=False,
+        kwargs={"env_id": spec.env_id, "goal": int(spec.goal), "benchmark_seed": int(spec.benchmark_seed),
+                "max_episode_steps": int(spec.max_episode_steps)},
+    )
+
+
 def make_env_from_spec(spec: EnvSpec) -> gym.Env:
     return make_env(spec.env_id, goal=spec.goal, benchmark_seed=spec.benchmark_seed, max_episode_steps=spec.max_episode_steps)
 

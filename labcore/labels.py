@@ -11,19 +11,36 @@ Three ways to label a pair:
   poor), ``equal`` (a tie when the returns are close), ``myopic`` (later steps
   weigh more, ``gamma^(H-1-t)``), composable in one :class:`Teacher`.
 
-Scales. Meta-World segment returns are in the hundreds, so a raw ``beta = 1``
-would be an oracle in all but name. Here ``beta`` and both thresholds are
-relative to the batch's mean absolute segment return ``R_bar``: the teacher
-prefers ``a`` with probability ``sigmoid(beta (R_a - R_b) / R_bar)``, skips
-when ``max(R_a, R_b) < skip_fraction * R_bar`` and ties when
-``|R_a - R_b| < equal_fraction * R_bar``. The original B-Pref code squares
-its mistake rate by accident after the first labelling session; here every
-parameter is read, never modified, so the rate is what it says.
+Conventions. The presets follow B-Pref's own ``get_label`` (``reward_model.py``
+of rll-research/BPref), so "beta = 1" or "skip 0.1" means what it means there:
+
+* the stochastic teacher prefers ``a`` with probability
+  ``sigmoid(beta (R_a - R_b))`` on the returns themselves. Meta-World segment
+  returns are in the hundreds, so B-Pref's ``beta = 1`` is nearly an oracle;
+  ``beta_scale="mean_abs_return"`` keeps the lab's earlier scaled teacher,
+  ``sigmoid(beta (R_a - R_b) / R_bar)`` with ``R_bar`` the batch's mean absolute
+  return, for which ``beta = 1`` is a genuinely noisy person;
+* skip and equal compare the plain (undiscounted) sums ``S_a, S_b``, even for a
+  myopic teacher, with thresholds ``fraction * m``; ``m`` is the batch's mean
+  absolute plain segment return (B-Pref's margin is the mean true return of a
+  segment-length piece of recent episodes, the same quantity measured on the
+  agent's data). A query is answered when ``max(S_a, S_b) > skip_fraction * m``
+  (no skipping at 0) and tied when ``|S_a - S_b| < equal_fraction * m``;
+* a deterministic teacher answers "the first segment" on an exact tie, as
+  B-Pref does (``exact_ties="half"`` answers 0.5 instead);
+* the mistake flip comes before the "equal" answer, as in B-Pref.
+
+B-Pref's training loop multiplies its skip and equal thresholds by their
+fraction a second time from PEBBLE's second feedback session on (they are set
+as ``margin * eps`` and the setter multiplies by ``eps`` again), so its
+thresholds shrink to ``eps^2 m`` after the first session; the mistake rate is
+only ever read. Here every parameter is used as given.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.special import expit
@@ -109,18 +126,26 @@ def stochastic_preference_probability(return_a, return_b, beta: float, scale: fl
 
 @dataclass(frozen=True)
 class Teacher:
-    """A B-Pref scripted teacher; the defaults are the oracle."""
+    """A B-Pref scripted teacher, with B-Pref's conventions (see the module docstring); the defaults are the oracle.
+
+    ``R``: the return the teacher sees (myopically weighted); ``S``: the plain sum of rewards; ``m``: the batch's
+    mean ``|S|``.
+    """
 
     beta: float = np.inf
-    """Rationality: ``P(a > b) = sigmoid(beta (R_a - R_b) / R_bar)``; ``inf`` answers deterministically."""
+    """Rationality: ``P(a > b) = sigmoid(beta (R_a - R_b))`` (B-Pref); ``inf`` answers deterministically."""
     mistake: float = 0.0
     """Probability of flipping the answer."""
     skip_fraction: float = 0.0
-    """Skip the query when ``max(R_a, R_b) < skip_fraction * R_bar``."""
+    """Answer only when ``max(S_a, S_b) > skip_fraction * m`` (B-Pref's ``eps_skip``; 0: never skip)."""
     equal_fraction: float = 0.0
-    """Answer 'equal' (0.5) when ``|R_a - R_b| < equal_fraction * R_bar``."""
+    """Answer 'equal' (0.5) when ``|S_a - S_b| < equal_fraction * m`` (B-Pref's ``eps_equal``)."""
     myopic_gamma: float = 1.0
-    """Weight step ``t`` of an ``H``-step segment by ``myopic_gamma^(H-1-t)``."""
+    """Weight step ``t`` of an ``H``-step segment by ``myopic_gamma^(H-1-t)`` (B-Pref's ``teacher_gamma``)."""
+    beta_scale: Literal["raw", "mean_abs_return"] = "raw"
+    """``raw``: B-Pref's ``beta (R_a - R_b)``; ``mean_abs_return``: the lab's scaled ``beta (R_a - R_b) / R_bar``."""
+    exact_ties: Literal["first", "half"] = "first"
+    """A deterministic teacher's answer when ``R_a == R_b``: ``first`` (B-Pref: segment ``a``) or ``half`` (0.5)."""
 
     def __post_init__(self) -> None:
         if not (self.beta > 0):
@@ -129,6 +154,8 @@ class Teacher:
             raise ValueError(f"mistake is a probability; got {self.mistake}.")
         if self.skip_fraction < 0 or self.equal_fraction < 0 or not (0 < self.myopic_gamma <= 1):
             raise ValueError("skip_fraction and equal_fraction must be >= 0 and myopic_gamma in (0, 1].")
+        if self.beta_scale not in ("raw", "mean_abs_return") or self.exact_ties not in ("first", "half"):
+            raise ValueError("beta_scale is 'raw' or 'mean_abs_return'; exact_ties is 'first' or 'half'.")
 
     def label(self, rewards: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Answer queries ``rewards [P, 2, H]``; returns ``(labels [P], answered [P] bool)``.
@@ -138,23 +165,28 @@ class Teacher:
         rewards = np.asarray(rewards, dtype=np.float64)
         if rewards.ndim != 3 or rewards.shape[1] != 2:
             raise ValueError(f"rewards must be [pairs, 2, steps]; got {rewards.shape}.")
-        R = myopic_return(rewards, self.myopic_gamma)  # [P, 2]
-        scale = np.mean(np.abs(R)) or 1.0
+        if not np.all(np.isfinite(rewards)):
+            raise ValueError("rewards contain NaN or infinite values.")
+        S = rewards.sum(-1)  # [P, 2], what skip and equal look at
+        R = myopic_return(rewards, self.myopic_gamma)  # [P, 2], what the answer is based on
+        margin = np.mean(np.abs(S)) or 1.0
         if np.isinf(self.beta):
-            labels = return_labels(R)
+            labels = return_labels(R) if self.exact_ties == "half" else (R[:, 0] >= R[:, 1]).astype(np.float64)
         else:
+            scale = (np.mean(np.abs(R)) or 1.0) if self.beta_scale == "mean_abs_return" else 1.0
             labels = (rng.random(len(R)) < stochastic_preference_probability(R[:, 0], R[:, 1], self.beta, scale)).astype(np.float64)
         flip = rng.random(len(R)) < self.mistake
         labels = np.where(flip, 1.0 - labels, labels)
-        labels = np.where(np.abs(R[:, 0] - R[:, 1]) < self.equal_fraction * scale, 0.5, labels)
-        answered = R.max(axis=1) >= self.skip_fraction * scale
+        labels = np.where(np.abs(S[:, 0] - S[:, 1]) < self.equal_fraction * margin, 0.5, labels)
+        answered = S.max(axis=1) > self.skip_fraction * margin if self.skip_fraction > 0 else np.ones(len(S), bool)
         return np.where(answered, labels, np.nan), answered
 
 
-#: The B-Pref presets.
+#: The B-Pref presets (B-Pref's conventions), and the lab's scaled stochastic teacher.
 TEACHERS = {
     "oracle": Teacher(),
     "stochastic": Teacher(beta=1.0),
+    "stochastic_scaled": Teacher(beta=1.0, beta_scale="mean_abs_return"),
     "mistake": Teacher(mistake=0.1),
     "skip": Teacher(skip_fraction=0.1),
     "equal": Teacher(equal_fraction=0.1),

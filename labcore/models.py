@@ -239,12 +239,19 @@ def load_policy(path: str | os.PathLike) -> GaussianMLPPolicy:
     except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError or EOFError by case
         raise ValueError(f"{path} is not a labcore policy checkpoint, or holds objects other than tensors and plain data "
                          f"({type(err).__name__}); it was not loaded. Train or export it with labcore.models.save_policy.") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a labcore policy checkpoint (expected format {CHECKPOINT_FORMAT!r}).")
-    config = dict(blob["config"])
-    config["hidden"] = tuple(config["hidden"])
-    policy = policy_from_config(GaussianMLPConfig(**config))
-    policy.load_state_dict(blob["state_dict"])
+    if not isinstance(blob, dict) or not isinstance(blob.get("format"), str) or not blob["format"].startswith("labcore"):
+        raise ValueError(f"{path} is not a labcore policy checkpoint (expected format {CHECKPOINT_FORMAT!r}); it was not loaded.")
+    if blob["format"] != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is a checkpoint of format {blob['format']!r} (labcore {blob.get('labcore_version', '?')}); this labcore "
+                         f"{labcore.__version__} reads {CHECKPOINT_FORMAT!r}. Retrain it, or load it with the labcore version that wrote it.")
+    try:
+        config = dict(blob["config"])
+        config["hidden"] = tuple(config["hidden"])
+        policy = policy_from_config(GaussianMLPConfig(**config))
+        policy.load_state_dict(blob["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:  # missing fields, unknown config keys, wrong tensor shapes
+        raise ValueError(f"{path} claims format {CHECKPOINT_FORMAT!r} but its contents do not fit it ({type(err).__name__}: "
+                         f"{str(err)[:200]}); the file is damaged: retrain it or ask for a fresh copy.") from None
     policy.eval()
     policy._source = path.name
     return policy

@@ -10,10 +10,14 @@ ASSETS_DIR = REPO_ROOT / "assets"
 RESULTS_DIR = ASSETS_DIR / "results"
 
 
+def runs_root() -> Path:
+    """The runs directory itself (not created): ``$LAB_RUNS_DIR`` or ``runs/`` at the top of the checkout."""
+    return Path(os.environ.get("LAB_RUNS_DIR", REPO_ROOT / "runs"))
+
+
 def runs_dir(*parts: str) -> Path:
     """A folder under the runs directory (created); ``runs_dir('02_data')``."""
-    root = Path(os.environ.get("LAB_RUNS_DIR", REPO_ROOT / "runs"))
-    path = root.joinpath(*parts)
+    path = runs_root().joinpath(*parts)
     path.mkdir(parents=True, exist_ok=True)
     return path
 

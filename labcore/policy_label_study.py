@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore.atomic import write_json_atomic
+from labcore.atomic import read_json_object, write_json_atomic
 from labcore.bc import BCConfig, train_bc
 from labcore.calibration import MIXTURE_STD, behaviour_spec
 from labcore.models import save_policy
@@ -125,10 +125,14 @@ def behaviour_levels(task: str) -> dict[str, float]:
             f"`python -m labcore calibrate --family mixture --env metaworld/{task} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
             f"--out assets/results/mixture_calibration_{task}.json`."
         )
-    record = json.loads(path.read_text())
+    fix = f"make it again with `python -m labcore calibrate --family mixture --env metaworld/{task} ... --out assets/results/{path.name}`"
+    record = read_json_object(path, fix)
     if record.get("family") != "mixture":
-        raise ValueError(f"{path.name} is not a mixture calibration (family {record.get('family')!r}).")
-    return {"0.5": float(record["targets"]["0.5"]), "0.2": float(record["targets"]["0.2"])}
+        raise ValueError(f"{path.name} is not a mixture calibration (family {record.get('family')!r}); {fix}.")
+    try:
+        return {"0.5": float(record["targets"]["0.5"]), "0.2": float(record["targets"]["0.2"])}
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path.name} has no numeric targets '0.5' and '0.2'; {fix}.") from None
 
 
 def behaviour_specs(task: str, dataset: str) -> list[PolicySpec]:

@@ -35,7 +35,6 @@ Wilson interval. Final policies, no checkpoint selection.
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -43,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labcore.atomic import read_json_object
 from labcore.bc import BCConfig, train_bc
 from labcore.labels import return_labels, sample_segment_pairs
 from labcore.models import save_policy
@@ -128,8 +128,12 @@ def noise_levels(task: str) -> dict[str, float]:
             f"no noise calibration for {task} at {path}; make it with "
             f"`python -m labcore calibrate --env {env_id} --out {path}`."
         )
-    targets = json.loads(path.read_text())["targets"]
-    return {"0.5": float(targets["0.5"]), "0.2": float(targets["0.2"])}
+    fix = f"make it again with `python -m labcore calibrate --env {env_id} --out assets/results/{path.name}`"
+    try:
+        targets = read_json_object(path, fix)["targets"]
+        return {"0.5": float(targets["0.5"]), "0.2": float(targets["0.2"])}
+    except (KeyError, TypeError):
+        raise ValueError(f"{path.name} has no numeric targets '0.5' and '0.2'; {fix}.") from None
 
 
 def collect_study_datasets(task: str, episodes: int, seed: int, workers: int | None = None, progress: bool = True,

@@ -4,7 +4,8 @@ Every episode is described by an :class:`EpisodeJob` (environment spec, episode
 seed, which policy) so that it can run in any worker process and give the same
 result: the episode seed drives both ``env.reset(seed=...)`` and the
 ``numpy.random.Generator`` of the action noise. Workers are processes
-(``concurrent.futures``), one per core by default; each keeps its environments
+(:func:`labcore.parallel.map_in_workers`, which ends them all on an
+interrupt), one per core by default; each keeps its environments
 and policies alive between jobs, because building a Meta-World benchmark costs
 about 0.7 s.
 
@@ -17,14 +18,13 @@ the 95% interval is Wilson's (``scipy.stats.binomtest``), which stays sensible a
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from typing import Callable, Literal, Sequence
 
 import numpy as np
 
 from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec, set_goal
+from labcore.parallel import map_in_workers
 from labcore.policies import BehaviourPolicy, mixture_policy, sample_action, scripted_policy
 
 
@@ -51,6 +51,9 @@ class PolicySpec:
             return PolicySpec("scripted", 0.0 if noise_std is None else noise_std)
         if not os.path.isfile(text):
             raise FileNotFoundError(f"policy {text!r} is neither 'scripted' nor an existing checkpoint file.")
+        from labcore.models import load_policy
+
+        load_policy(text)  # a bad file is refused here, with its name, before any worker starts
         return PolicySpec("checkpoint", noise_std, os.path.abspath(text))
 
     def build(self, env_id: str) -> BehaviourPolicy:
@@ -196,9 +199,18 @@ def _env_for(spec: EnvSpec):
     return env
 
 
+def _policy_key(spec: PolicySpec, env_id: str) -> tuple:
+    """Cache key of a built policy; a checkpoint's key includes its file's identity, so a retrained
+    checkpoint written to the same path (atomically: a new inode) is loaded afresh, not served stale."""
+    if spec.kind == "checkpoint":
+        stat = os.stat(spec.checkpoint)
+        return spec, env_id, stat.st_ino, stat.st_mtime_ns, stat.st_size
+    return spec, env_id
+
+
 def _run_job(args: tuple[EpisodeJob, tuple[PolicySpec, ...]]) -> Episode:
     job, specs = args
-    key = (specs[job.policy_index], job.env.env_id)
+    key = _policy_key(specs[job.policy_index], job.env.env_id)
     if key not in _POLICIES:
         _POLICIES[key] = specs[job.policy_index].build(job.env.env_id)
     return run_episode(_env_for(job.env), _POLICIES[key], job)
@@ -234,8 +246,7 @@ def run_jobs(
     chunksize = max(1, min(GOALS_PER_SEED, len(jobs) // (4 * workers)))
     for spec in {job.env for job in jobs if job.env.env_id.startswith("robosuite/")}:
         _env_for(spec)  # build once here (~5 s); the forked workers inherit it instead of each building their own
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork"), initializer=_init_worker) as pool:
-        return list(tqdm(pool.map(_run_job, payload, chunksize=chunksize), total=len(jobs), desc=desc, disable=not progress))
+    return map_in_workers(_run_job, payload, workers, chunksize=chunksize, desc=desc, progress=progress, initializer=_init_worker)
 
 
 def episode_seed(root_seed: int, index: int) -> int:

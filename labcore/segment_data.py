@@ -19,12 +19,11 @@ half-and-half targets, not dropped.
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 
 import numpy as np
 
+from labcore.parallel import map_in_workers
 from labcore.rollouts import Episode
 
 
@@ -109,8 +108,7 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     if workers == 1:
         values = [_values_job(p) for p in tqdm(payload, desc="oracle values", disable=not progress)]
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork")) as ex:
-            values = list(tqdm(ex.map(_values_job, payload, chunksize=4), total=len(payload), desc="oracle values", disable=not progress))
+        values = map_in_workers(_values_job, payload, workers, chunksize=4, desc="oracle values", progress=progress)
     lookup = {(e, int(t)): float(v) for e, p, vals in zip(order, payload, values) for t, v in zip(p[1], vals)}
     value_first = np.array([lookup[(int(e), int(s))] for e, s in zip(pool.episode, pool.start)])
     value_last = np.array([lookup[(int(e), int(s) + pool.length)] for e, s in zip(pool.episode, pool.start)])

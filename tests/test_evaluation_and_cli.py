@@ -38,7 +38,7 @@ def test_bc_is_seeded_and_learns():
 
 
 def test_cli_collect_train_evaluate(tmp_path, capsys):
-    data, ckpt, out = tmp_path / "demos", tmp_path / "bc.pt", tmp_path / "eval.json"
+    data, ckpt, out = tmp_path / "demos-v0", tmp_path / "bc.pt", tmp_path / "eval.json"
     assert main(["collect", "--env", "dmc/point_mass-easy", "--policy", "scripted", "--noise", "0.05", "--episodes", "4",
                  "--seed", "1", "--out", str(data), "--workers", "1", "--max-steps", "150"]) == 0
     assert main(["train-bc", "--data", str(data), "--out", str(ckpt), "--epochs", "2"]) == 0

@@ -52,22 +52,74 @@ def test_mistake_rate_matches_parameter():
 def test_equal_and_skip_follow_their_thresholds():
     rng = np.random.default_rng(2)
     r = segment_rewards(5000, rng)
-    R = r.sum(-1)
-    scale = np.mean(np.abs(R))
+    S = r.sum(-1)
+    margin = np.mean(np.abs(S))
     labels, _ = Teacher(equal_fraction=0.1).label(r, rng)
-    np.testing.assert_array_equal(labels == 0.5, np.abs(R[:, 0] - R[:, 1]) < 0.1 * scale)
+    np.testing.assert_array_equal(labels == 0.5, np.abs(S[:, 0] - S[:, 1]) < 0.1 * margin)
     _, answered = Teacher(skip_fraction=0.9).label(r, rng)
-    np.testing.assert_array_equal(answered, R.max(1) >= 0.9 * scale)
+    np.testing.assert_array_equal(answered, S.max(1) > 0.9 * margin)
 
 
-def test_stochastic_teacher_follows_bradley_terry():
+def test_a_myopic_teacher_skips_and_ties_on_plain_sums_as_b_pref_does():
+    # plain sums 10 and 9.5 (a tie at equal 0.1 * m); myopic returns 0.81 * 10 = 8.1 and 9.5 would not tie
+    r = np.array([[[10.0, 0.0, 0.0], [0.0, 0.5, 9.0]]])
+    labels, answered = Teacher(myopic_gamma=0.9, equal_fraction=0.1).label(r, np.random.default_rng(0))
+    assert answered.all() and labels[0] == 0.5
+
+
+def test_stochastic_teacher_follows_bradley_terry_on_raw_returns():
     rng = np.random.default_rng(3)
-    # one fixed query asked many times: the empirical preference matches sigmoid(beta dR / R_bar)
-    r = np.tile(np.array([[[6.0] * 4, [5.0] * 4]]), (40_000, 1, 1))
+    # one fixed query asked many times: B-Pref's P = sigmoid(beta dR) on the returns themselves
+    r = np.tile(np.array([[[1.5] * 4, [1.25] * 4]]), (40_000, 1, 1))
     labels, _ = Teacher(beta=1.0).label(r, rng)
+    p = expit(1.0 * (6.0 - 5.0))
+    assert abs(labels.mean() - p) < 4 * np.sqrt(p * (1 - p) / 40_000)
+
+
+def test_the_lab_scaled_stochastic_teacher_divides_by_the_mean_absolute_return():
+    rng = np.random.default_rng(3)
+    r = np.tile(np.array([[[6.0] * 4, [5.0] * 4]]), (40_000, 1, 1))
+    labels, _ = Teacher(beta=1.0, beta_scale="mean_abs_return").label(r, rng)
     R = r.sum(-1)
     p = expit((R[0, 0] - R[0, 1]) / np.mean(np.abs(R)))
     assert abs(labels.mean() - p) < 4 * np.sqrt(p * (1 - p) / 40_000)
+
+
+def test_exact_ties_go_to_the_first_segment_as_in_b_pref_or_to_one_half():
+    r = np.ones((3, 2, 4))
+    assert Teacher().label(r, np.random.default_rng(0))[0].tolist() == [1.0, 1.0, 1.0]
+    assert Teacher(exact_ties="half").label(r, np.random.default_rng(0))[0].tolist() == [0.5, 0.5, 0.5]
+
+
+def bpref_get_label(r_1, r_2, thres_skip, thres_equal, gamma):
+    """B-Pref's ``RewardModel.get_label`` (rll-research/BPref, reward_model.py) without its beta and mistake
+    branches, transcribed step by step: rewards ``[B, T, 1]``; labels ``1`` = second segment preferred, ``-1`` = equal."""
+    sum_1, sum_2 = r_1.sum(1), r_2.sum(1)
+    keep = np.ones(len(r_1), bool)
+    if thres_skip > 0:
+        keep = (np.maximum(sum_1, sum_2) > thres_skip).reshape(-1)
+        r_1, r_2 = r_1[keep], r_2[keep]
+        sum_1, sum_2 = r_1.sum(1), r_2.sum(1)
+    margin_index = (np.abs(sum_1 - sum_2) < thres_equal).reshape(-1)
+    t_1, t_2 = r_1.copy(), r_2.copy()
+    for index in range(r_1.shape[1] - 1):
+        t_1[:, :index + 1] *= gamma
+        t_2[:, :index + 1] *= gamma
+    labels = 1 * (t_1.sum(1) < t_2.sum(1))
+    labels[margin_index] = -1
+    return keep, labels.reshape(-1)
+
+
+@pytest.mark.parametrize("skip, equal, gamma", [(0, 0, 1.0), (0.7, 0, 1.0), (0, 0.1, 1.0), (0, 0, 0.9), (0.5, 0.2, 0.8)])
+def test_deterministic_teachers_give_b_prefs_own_answers(skip, equal, gamma):
+    rng = np.random.default_rng(11)
+    r = np.round(rng.uniform(0, 3, size=(4000, 2, 6)), 1)  # rounding makes exact ties happen
+    margin = np.mean(np.abs(r.sum(-1)))
+    keep, theirs = bpref_get_label(r[:, 0, :, None], r[:, 1, :, None], skip * margin, equal * margin, gamma)
+    ours, answered = Teacher(skip_fraction=skip, equal_fraction=equal, myopic_gamma=gamma).label(r, rng)
+    np.testing.assert_array_equal(answered, keep)
+    mapped = np.select([theirs == -1, theirs == 1], [0.5, 0.0], 1.0)  # B-Pref's 1 = second segment, -1 = equal
+    np.testing.assert_array_equal(ours[answered], mapped)
 
 
 def test_myopic_weights_hand_computed():
