@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine with Python 3.11 and pip:
 #   make lab    installs the lab into .venv and opens JupyterLab on the notebooks
-#   make test   installs the lab into .venv and runs the whole test suite (smoke profile)
+#   make test   installs the lab into .venv (and Debian's chromium for the browser test) and runs the whole test suite (smoke profile)
 #   make assignments  builds student notebooks and autograders from the lessons into assignments/ (offline)
 PYTHON ?= python3.11
 VENV ?= .venv
@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # Headless rendering everywhere; the test suite runs the smoke profile, with viewers replaced by static previews.
 export MUJOCO_GL ?= egl
 
-.PHONY: install lab test assignments clean
+.PHONY: install lab test browser assignments clean
 
 install: $(STAMP)
 
@@ -27,7 +27,14 @@ LAB_FLAGS ?= --ServerApp.root_dir=$(CURDIR) $(if $(filter 0,$(shell id -u)),--al
 lab: install
 	$(BIN)/jupyter lab $(LAB_FLAGS) notebooks/01_likelihood_mismatch_and_regret.ipynb
 
-test: install
+# Debian's Chromium for the browser tests (Playwright from environment.txt drives it); installed once, when missing.
+SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+
+browser:
+	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the browser tests"; \
+		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium >/dev/null; }
+
+test: install browser
 	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest
 
 assignments: install

@@ -51,3 +51,5 @@ def test_no_machine_paths_or_widget_stubs_in_outputs(path):
             for marker in ("/work/", "/home/", "/root/", "/tmp/", ".venv/"):
                 assert marker not in text, f"{path.name}: cell {i} shows a machine path ({marker}): {text[:120]!r}"
             assert "HBox(children=" not in text, f"{path.name}: cell {i} stored a progress-bar widget stub; run headless (LAB_HEADLESS=1)"
+            assert "interactive(children=" not in text, f"{path.name}: cell {i} stored sliders as text; use labcore.viz.notebook.sliders"
+            assert "application/vnd.jupyter.widget-view+json" not in out.get("data", {}), f"{path.name}: cell {i} stored a widget view"

@@ -257,3 +257,17 @@ def test_still_frames_are_images_of_the_episode():
     assert np.abs(frames[0].astype(int) - frames[1].astype(int)).max() > 0  # the mass moved
     with pytest.raises(ValueError, match="steps must lie"):
         still_frames(episode, [7])
+
+
+def test_sliders_are_a_clear_line_when_headless_and_widgets_when_live(monkeypatch, capsys):
+    import ipywidgets as widgets
+
+    from labcore.viz.notebook import sliders
+
+    calls = []
+    monkeypatch.setenv("LAB_HEADLESS", "1")
+    assert sliders(lambda slip=0.1: calls.append(slip), slip=widgets.FloatSlider(value=0.1, description="slip")) is None
+    assert "sliders for slip" in capsys.readouterr().out and calls == []
+    monkeypatch.setenv("LAB_HEADLESS", "0")
+    sliders(lambda slip=0.1: calls.append(slip), slip=widgets.FloatSlider(value=0.3, description="slip"))
+    assert calls == [0.3]  # interact calls the function once with the sliders' values

@@ -65,3 +65,20 @@ def show_html_page(path: str | os.PathLike, height: int = 480):
     page = HTML(f'<iframe srcdoc="{html.escape(path.read_text(encoding="utf-8"))}" style="width:100%;height:{height}px;border:none"></iframe>')
     display(page)
     return page
+
+
+def sliders(function, **controls):
+    """``ipywidgets.interact(function, **controls)`` in a live notebook; headless, a line saying where the sliders went.
+
+    A notebook executed headless would otherwise store the widget as the text
+    ``interactive(children=(FloatSlider(...` (widgets need a live kernel), which is
+    what a fresh clone would show.
+    """
+    if headless():
+        names = ", ".join(getattr(c, "description", name) or name for name, c in controls.items())
+        print(f"[sliders for {names}: they appear here when the notebook runs in a live JupyterLab kernel; "
+              "the figure above shows the default values]")
+        return None
+    import ipywidgets as widgets
+
+    return widgets.interact(function, **controls)
