@@ -210,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("reproduce", help="reproduce a seed experiment and write its result file")
+    p = sub.add_parser("reproduce", help="reproduce an experiment of the source papers and write its result file")
     p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld"],
                    help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-study: PPL vs CPL on regret labels, resumable by cell (notebook 04); "
                         "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05)")

@@ -1,4 +1,4 @@
-"""Behaviour cloning of the reference policy (the seed-2 recipe).
+"""Behaviour cloning of the reference policy (the course report's recipe).
 
 Mean-squared error between the policy mean and the demonstrator's intended
 action ``clip(mu_expert(s))``, on successful demonstrations only; the log std
@@ -6,7 +6,7 @@ stays fixed at -1 (MSE gives it no gradient). Adam, learning rate 3e-4, 60
 epochs, batch 256.
 
 For noise-free demonstrations the intended action is the executed one, as in
-the seed report. For demonstrations collected with action noise it is not: the
+the course report. For demonstrations collected with action noise it is not: the
 stored behaviour mean is the expert's correction in a state the noise pushed it
 into, and learning it (as DART does) makes the clone robust to its own small
 errors. Both cases use the same target, read from the policy-label fields.

@@ -45,7 +45,7 @@ import gymnasium as gym
 import numpy as np
 
 METAWORLD_PREFIX, DMC_PREFIX, ROBOSUITE_PREFIX = "metaworld/", "dmc/", "robosuite/"
-#: The Meta-World tasks the lab's experiments use (the seed report's two and the PPL paper's six).
+#: The Meta-World tasks the lab's experiments use (the course report's two and the PPL paper's six).
 LAB_METAWORLD_TASKS = (
     "bin-picking-v3", "peg-insert-side-v3", "button-press-v3", "door-open-v3",
     "drawer-open-v3", "plate-slide-v3", "sweep-into-v3",

@@ -2,7 +2,8 @@
 
 Three ways to label a pair:
 
-* the **seed-2 rule** over whole episodes: success beats failure; between two
+* the **course report's rule** (the report *Preference Optimization for Continuous
+  Robotic Control*) over whole episodes: success beats failure; between two
   successes the higher discounted return (gamma 0.99) wins; two failures tie;
 * **segment return**: the segment with the higher sum of rewards wins;
 * the **B-Pref teachers** (Lee et al. 2021), scripted stand-ins for people:
@@ -49,8 +50,8 @@ from labcore.datasets import PreferencePair
 from labcore.rollouts import Episode
 
 
-def seed2_episode_pairs(episodes: list[Episode], pairs_per_episode: int, rng: np.random.Generator, gamma: float = 0.99) -> list[PreferencePair]:
-    """Whole-episode pairs labelled by the seed-2 rule; each episode is paired with ``pairs_per_episode`` random others."""
+def report_rule_pairs(episodes: list[Episode], pairs_per_episode: int, rng: np.random.Generator, gamma: float = 0.99) -> list[PreferencePair]:
+    """Whole-episode pairs labelled by the course report's rule; each episode is paired with ``pairs_per_episode`` random others."""
     if len(episodes) < 2:
         raise ValueError("need at least two episodes to make pairs.")
     pairs = []
@@ -58,12 +59,12 @@ def seed2_episode_pairs(episodes: list[Episode], pairs_per_episode: int, rng: np
         others = rng.choice(np.delete(np.arange(len(episodes)), i), size=min(pairs_per_episode, len(episodes) - 1), replace=False)
         for j in others:
             other = episodes[int(j)]
-            label = seed2_label(ep, other, gamma)
+            label = report_rule_label(ep, other, gamma)
             pairs.append(PreferencePair(ep.episode_id, 0, len(ep), other.episode_id, 0, len(other), label))
     return pairs
 
 
-def seed2_label(a: Episode, b: Episode, gamma: float = 0.99) -> float:
+def report_rule_label(a: Episode, b: Episode, gamma: float = 0.99) -> float:
     """1 if ``a`` is preferred, 0 if ``b``, 0.5 for a tie (both failed, or equal returns)."""
     if a.succeeded != b.succeeded:
         return 1.0 if a.succeeded else 0.0

@@ -2,11 +2,11 @@
 
     python -m labcore reproduce robosuite-dpo --profile lab --out FILE.json
 
-The seed report's Lift experiment started from a BC policy with 0% success,
+The course report's Lift experiment started from a BC policy with 0% success,
 so it could not show a collapse. Here the reference is competent: BC from
 demonstrations of the scripted controller (:class:`labcore.policies.LiftScripted`,
 noise 0.1), then exactly the Meta-World pipeline of :mod:`labcore.reproduce`
-(seed-2 pairs from the reference's rollouts; DPO, DPOP in both placements,
+(pairs by the course report's rule from the reference's rollouts; DPO, DPOP in both placements,
 RLHF with RWR and with PPO on the learned reward), and the policy-label study
 of :mod:`labcore.ppl_study` (CPL, CPL+BC, PPL, PPL+BC, PPL-deterministic, DPO
 and BC on homogeneous and heterogeneous data; the noise levels for 50% and
@@ -47,7 +47,7 @@ DPO_SCALES = {
                             ppo_iterations=30, ppo_episodes=32, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
 }
 """DPO pipeline sizes. Robosuite steps about 20 times slower than Meta-World, so the paper profile has 400
-demonstrations and rollouts (Meta-World: 2,500 and 1,000) and PPO 30 rounds of 32 episodes (the seed's 60 x 64
+demonstrations and rollouts (Meta-World: 2,500 and 1,000) and PPO 30 rounds of 32 episodes (the course report's 60 x 64
 would take about 40 minutes alone); evaluation is 200 episodes per method. BC trains for 150 epochs, not
 Meta-World's 60: on Lift's 10-20 thousand steps, 60 epochs left BC at 10% success and 150 reached 98%
 (200 demonstrations, 50 evaluation episodes; measured while choosing these sizes)."""

@@ -3,7 +3,7 @@
 ``obs -> Linear -> LayerNorm -> ReLU -> Linear -> LayerNorm -> ReLU -> Linear -> mean``
 (39-256-256-4 on Meta-World), with a state-independent log standard deviation
 that is either fixed (a buffer) or learned (a parameter). The mean head is
-linear, without tanh, as in the seed report: the mean may leave the action box,
+linear, without tanh, as in the course report: the mean may leave the action box,
 and the simulator receives the clipped action.
 
 Two bounded variants (notebook 04's PPL study), whose actions always lie
@@ -192,7 +192,7 @@ def reduce_steps(logp: torch.Tensor, reduction: Literal["sum", "mean"], mask: to
     """Trajectory log-probability from per-step values: ``logp [batch, T]`` -> ``[batch]``.
 
     ``sum`` gives ``log pi(tau) = sum_t log pi(a_t|s_t)``; ``mean`` divides by
-    the number of (unmasked) steps, as the seed report's DPO did.
+    the number of (unmasked) steps, as the course report's DPO did.
     """
     if logp.ndim != 2:
         raise ValueError(f"logp must be [batch, T]; got shape {tuple(logp.shape)}.")

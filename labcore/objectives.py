@@ -31,7 +31,7 @@ def dpop_loss(
     """DPO-Positive: penalise the preferred side's log-probability falling below the reference's.
 
     ``inside`` (Pal et al. 2024): ``-log sigmoid(beta [(logp_w - ref_w) - (logp_l - ref_l) - lam max(0, ref_w - logp_w)])``.
-    ``outside`` (the seed report): ``dpo_loss + lam max(0, ref_w - logp_w)``, unscaled by beta.
+    ``outside`` (the course report): ``dpo_loss + lam max(0, ref_w - logp_w)``, unscaled by beta.
     With small beta the outside penalty is far stronger: outside lam 0.5 at beta 0.01
     acts like inside lam of about 50 near the start of training.
     """

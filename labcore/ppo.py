@@ -15,7 +15,7 @@ the last state's value is bootstrapped. With a fixed log std (the lab's BC
 reference) the entropy term is a constant and has no effect; it matters only
 for a policy whose log std is learned.
 
-The seed report's settings are the defaults (LAB_NOTES section 2: gamma 0.99,
+The course report's settings are the defaults (LAB_NOTES section 2: gamma 0.99,
 GAE lambda 0.95, clip 0.2, 4 PPO epochs, minibatch 2048, entropy 1e-3, policy
 learning rate 1e-4, value 5e-5). The seed found PPO unstable on sparse-reward
 robot tasks; here it optimises a dense learned reward, which is what the
@@ -58,7 +58,7 @@ class ValueNet(nn.Module):
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """Settings of :func:`ppo_finetune` (defaults: the seed report's PPO)."""
+    """Settings of :func:`ppo_finetune` (defaults: the course report's PPO)."""
 
     iterations: int = 60
     """Rollout-and-update rounds."""

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from labcore.bc import BCConfig, train_bc
-from labcore.labels import seed2_episode_pairs
+from labcore.labels import report_rule_pairs
 from labcore.models import save_policy
 from labcore.ppo import PPOConfig, ppo_finetune
 from labcore.profiles import PROFILES
@@ -56,7 +56,7 @@ class ReproduceScale:
     rollouts: int
     """Stochastic rollouts of the reference policy."""
     pairs_per_rollout: int
-    """Seed-2 pairs per rollout."""
+    """Pairs by the course report's rule per rollout."""
     epochs: int
     """Preference-training epochs (DPO, DPOP) and reward-model / RWR epochs."""
     eval_seeds: int
@@ -160,7 +160,7 @@ def reference_rollouts_and_pairs(env_id: str, reference, scale: ReproduceScale, 
                             [PolicySpec("checkpoint", None, str(ref_path))], workers, "reference rollouts", progress)
     for i, ep in enumerate(rollouts):
         ep.episode_id = i
-    pairs = seed2_episode_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
+    pairs = report_rule_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
     decisive = [p for p in pairs if rollouts[p.episode_a].succeeded != rollouts[p.episode_b].succeeded]
     if not decisive:
         raise RuntimeError("the reference rollouts contain no success-versus-failure pair; use a larger profile.")

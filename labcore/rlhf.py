@@ -1,7 +1,7 @@
 """Classic RLHF: a Bradley-Terry reward model, then reward-weighted regression (RWR).
 
 Reward model: a per-step MLP ``r_phi(s, a)``; a segment's predicted return is the
-sum or the mean of its per-step rewards (``pooling``; the seed report used the
+sum or the mean of its per-step rewards (``pooling``; the course report used the
 mean). It is fitted with ``-log sigmoid(R_phi(sigma_w) - R_phi(sigma_l))``.
 
 Policy improvement (RWR): each rollout ``tau_i`` gets the weight
@@ -50,7 +50,7 @@ class RLHFConfig:
     """Settings of the reward model and of RWR."""
 
     pooling: str = "mean"
-    """Segment return: ``mean`` (seed report) or ``sum`` of per-step rewards."""
+    """Segment return: ``mean`` (course report) or ``sum`` of per-step rewards."""
     reward_epochs: int = 20
     """Reward-model passes over the pairs."""
     reward_lr: float = 3e-4

@@ -9,7 +9,7 @@ interrupt), one per core by default; each keeps its environments
 and policies alive between jobs, because building a Meta-World benchmark costs
 about 0.7 s.
 
-Evaluation follows the seed report: deterministic actions (the mean), every
+Evaluation follows the course report: deterministic actions (the mean), every
 goal of ``n_seeds`` benchmark seeds x 50 goals, success if any step succeeds;
 the 95% interval is Wilson's (``scipy.stats.binomtest``), which stays sensible at
 0% and 100%, unlike the normal approximation.

@@ -5,7 +5,7 @@
 For each task: evaluate the noise-free scripted expert (deterministic, ``seeds x 50``
 goals on benchmark seeds 0..seeds-1), collect ``demos`` demonstrations with
 action noise ``demo_noise`` on benchmark seeds from 1000 up (disjoint goals),
-train BC (seed-2 recipe, targets the expert's intended actions), and evaluate
+train BC (the course report's recipe, targets the expert's intended actions), and evaluate
 it the same way. Writes one JSON with every number and the command.
 """
 

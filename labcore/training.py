@@ -148,7 +148,7 @@ def gather_windows(x: torch.Tensor, episodes: torch.Tensor, start: torch.Tensor,
 
 @dataclass(frozen=True)
 class PreferenceConfig:
-    """Settings of :func:`train_preferences` (defaults: the seed report's DPO)."""
+    """Settings of :func:`train_preferences` (defaults: the course report's DPO)."""
 
     method: str = "dpo"
     """One of ``METHODS``."""
@@ -169,7 +169,7 @@ class PreferenceConfig:
     assumed_std: float = 0.1
     """PPL-deterministic: the std assumed for every segment's behaviour policy."""
     reduction: str = "mean"
-    """How DPO/DPOP reduce per-step log-probs to a trajectory score: ``mean`` (seed report) or ``sum``."""
+    """How DPO/DPOP reduce per-step log-probs to a trajectory score: ``mean`` (course report) or ``sum``."""
     lr: float = 1e-5
     """Adam learning rate (cosine-annealed to 0 over training)."""
     epochs: int = 20

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.special import expit
 
-from labcore.labels import TEACHERS, Teacher, return_labels, sample_segment_pairs, seed2_episode_pairs, seed2_label
+from labcore.labels import TEACHERS, Teacher, return_labels, sample_segment_pairs, report_rule_pairs, report_rule_label
 from labcore.rollouts import Episode, EpisodeJob
 from labcore.envs import EnvSpec
 
@@ -19,13 +19,13 @@ def fake_episode(rewards, success_at=None, episode_id=0):
                    np.zeros(T, bool), success, "p", EpisodeJob(EnvSpec("dmc/point_mass-easy"), 0), episode_id=episode_id)
 
 
-def test_seed2_rule():
+def test_the_course_report_rule():
     win, lose = fake_episode([0, 0, 1], success_at=2), fake_episode([5, 5, 5])
-    assert seed2_label(win, lose) == 1.0 and seed2_label(lose, win) == 0.0
-    assert seed2_label(lose, fake_episode([9, 9, 9])) == 0.5  # two failures tie
+    assert report_rule_label(win, lose) == 1.0 and report_rule_label(lose, win) == 0.0
+    assert report_rule_label(lose, fake_episode([9, 9, 9])) == 0.5  # two failures tie
     early, late = fake_episode([1, 0, 0], success_at=0), fake_episode([0, 0, 1], success_at=2)
-    assert seed2_label(early, late) == 1.0  # discounting favours the earlier reward
-    pairs = seed2_episode_pairs([dataclasses.replace(e, episode_id=i) for i, e in enumerate([win, lose, early, late])], 2, np.random.default_rng(0))
+    assert report_rule_label(early, late) == 1.0  # discounting favours the earlier reward
+    pairs = report_rule_pairs([dataclasses.replace(e, episode_id=i) for i, e in enumerate([win, lose, early, late])], 2, np.random.default_rng(0))
     assert len(pairs) == 8 and all(p.episode_a != p.episode_b for p in pairs)
 
 

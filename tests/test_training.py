@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from labcore.labels import seed2_episode_pairs
+from labcore.labels import report_rule_pairs
 from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
 from labcore.rlhf import RLHFConfig, rwr_finetune, train_reward_model
 from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
@@ -21,7 +21,7 @@ def small_data():
     for i, e in enumerate(eps):
         e.episode_id = i
         e.success[:] = e.job.policy_index == 0  # a stand-in success flag: the low-noise policy "succeeds"
-    pairs = seed2_episode_pairs(eps, 4, np.random.default_rng(0))
+    pairs = report_rule_pairs(eps, 4, np.random.default_rng(0))
     data = EpisodeTensors.from_episodes(eps)
     torch.manual_seed(0)
     reference = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=4, act_dim=2, hidden=(32, 32)))
