@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+import signal
 import sys
 
 from labcore.atomic import write_json_atomic
@@ -267,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         args.profile = current_profile()
     from labcore.parallel import raise_keyboard_interrupt_on_sigterm
 
-    raise_keyboard_interrupt_on_sigterm()  # `kill PID` stops workers and writes nothing, like Ctrl-C
+    previous = raise_keyboard_interrupt_on_sigterm()  # `kill PID` stops workers and writes nothing, like Ctrl-C
     try:
         return args.func(args)
     except KeyboardInterrupt:
@@ -275,9 +276,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as err:
-        # DatasetError and CheckpointError are ValueErrors whose message names the file and the fix
+        # damaged datasets (DatasetError) and checkpoints raise ValueErrors whose message names the file and the fix
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,10 @@ so a dataset folder's name must too (``demos-v0``). The environment spec is
 stored as well (:func:`labcore.envs.gymnasium_spec`), so
 ``MinariDataset.recover_environment()`` builds the lab's environment.
 
+Reading never unpickles anything: episodes are HDF5 arrays, the records JSON
+and the pairs CSV, so a dataset someone sends cannot run code when loaded
+(checkpoints are read with ``torch.load(weights_only=True)`` for the same reason).
+
 Writes go to a temporary folder beside ``DIR`` that is renamed into place at
 the end, so an interrupted collection never leaves a half-written dataset.
 Loading checks every field and raises :class:`DatasetError` naming the

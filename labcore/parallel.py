@@ -76,10 +76,11 @@ def map_in_workers(
     return results
 
 
-def raise_keyboard_interrupt_on_sigterm() -> None:
-    """Treat SIGTERM like Ctrl-C in this process, so the same clean-up runs (used by the command line)."""
+def raise_keyboard_interrupt_on_sigterm():
+    """Treat SIGTERM like Ctrl-C in this process, so the same clean-up runs (used by the command line);
+    returns the previous handler, to put back with ``signal.signal(signal.SIGTERM, previous)``."""
 
     def handler(signum, frame):  # noqa: ARG001 - signal handler signature
         raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
-    signal.signal(signal.SIGTERM, handler)
+    return signal.signal(signal.SIGTERM, handler)
