@@ -32,7 +32,7 @@ import numpy as np
 from labcore.atomic import write_text_atomic
 from labcore.envs import EnvSpec, make_env_from_spec, mujoco_handles, set_goal, visual_geom_groups
 from labcore.rollouts import Episode, EpisodeJob, PolicySpec, episode_seed, run_episode
-from labcore.viz.mujoco_geometry import BodyTrajectory, PoseRecorder, safe_name
+from labcore.viz.mujoco_geometry import BodyTrajectory, PoseRecorder, safe_name, workspace_view
 
 REPLAY_TOLERANCE = 1e-6
 """Largest observation difference accepted between a stored episode and its re-simulation."""
@@ -166,7 +166,9 @@ def record_comparison(env_id: str, policies: Mapping[str, object], rrd_path: str
     job = EpisodeJob(spec, seed=benchmark_seed * 50 + goal, deterministic=True)  # the evaluation protocol's episode
     names = list(policies)
     keys = {name: safe_name(name, f"policy{i}") for i, name in enumerate(names)}  # entity paths take no spaces
-    blueprint = rs.side_by_side_blueprint([keys[n] for n in names], [f"series/{keys[n]}" for n in names], names=names)
+    env.reset(seed=job.seed)
+    blueprint = rs.side_by_side_blueprint([keys[n] for n in names], [f"series/{keys[n]}" for n in names], names=names,
+                                          eye=workspace_view(mujoco_handles(env)[1].xpos[None]))
     out = {}
     with rs.recording_file(rrd_path, f"compare-{env_id.split('/')[-1]}-goal{goal}", blueprint=blueprint) as recording:
         for name in names:
@@ -199,7 +201,9 @@ def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int
     model, _ = mujoco_handles(env)
     loaded = {name: _checked_policy(p) for name, p in policies.items()}
     sides = {"preferred": (episode_w, window_w), "rejected": (episode_l, window_l)}
-    blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides))
+    env.reset(seed=episode_w.job.seed)
+    blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides),
+                                          eye=workspace_view(mujoco_handles(env)[1].xpos[None]))
     out = {}
     with rs.recording_file(rrd_path, "preference-pair", blueprint=blueprint) as recording:
         lines = [f"label: P(preferred segment first) = {label:g}"]
@@ -235,15 +239,16 @@ def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: st
     scenes = [f"episode_{i}" for i in range(episodes)]
     import rerun.blueprint as rrb
 
-    blueprint = rrb.Blueprint(rrb.Tabs(*[rrb.Vertical(rrb.Spatial3DView(origin=s, name=s), rrb.TimeSeriesView(origin=f"series/{s}"), row_shares=[3, 2])
+    env = make_env_from_spec(EnvSpec(env_id, goal=0, benchmark_seed=seed, max_episode_steps=max_episode_steps))
+    model, data = mujoco_handles(env)
+    env.reset(seed=episode_seed(seed, 0))
+    eye = workspace_view(data.xpos[None])
+    blueprint = rrb.Blueprint(rrb.Tabs(*[rrb.Horizontal(rs.scene_view(s, s, eye), rs.series_plots(f"series/{s}", s), column_shares=[3, 2])
                                          for s in scenes]), collapse_panels=True)
-    out, env, model = [], None, None
+    out = []
     with rs.recording_file(rrd_path, f"record-{env_id.split('/')[-1]}", blueprint=blueprint) as recording:
         for i in tqdm(range(episodes), desc=f"recording {env_id}", disable=not progress):
             spec = EnvSpec(env_id, goal=i % 50, benchmark_seed=seed + i // 50, max_episode_steps=max_episode_steps)
-            if env is None:
-                env = make_env_from_spec(spec)
-                model, _ = mujoco_handles(env)
             set_goal(env, spec)
             rollout = rollout_with_poses(env, behaviour, EpisodeJob(spec, seed=episode_seed(seed, i), deterministic=deterministic))
             logp = {"own_at_executed": log_prob_series(rollout.episode, behaviour, at="executed")} if hasattr(behaviour, "log_prob") else {}

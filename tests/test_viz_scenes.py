@@ -271,3 +271,25 @@ def test_sliders_are_a_clear_line_when_headless_and_widgets_when_live(monkeypatc
     monkeypatch.setenv("LAB_HEADLESS", "0")
     sliders(lambda slip=0.1: calls.append(slip), slip=widgets.FloatSlider(value=0.3, description="slip"))
     assert calls == [0.3]  # interact calls the function once with the sliders' values
+
+
+def test_workspace_view_by_hand():
+    from labcore.viz.mujoco_geometry import workspace_view
+
+    # world body at the origin (ignored), two bodies spanning a 1 m box along x
+    xpos = np.zeros((2, 3, 3))
+    xpos[:, 1] = [0.0, 0.0, 0.0]
+    xpos[:, 2] = [1.0, 0.0, 0.0]
+    target, eye = workspace_view(xpos, direction=np.array([0.0, 0.0, 2.0]), margin=2.0)
+    lo, hi = np.percentile([0.0, 0.0, 1.0, 1.0], [5, 95])
+    np.testing.assert_allclose(target, [(lo + hi) / 2, 0, 0])
+    np.testing.assert_allclose(eye - target, [0, 0, 2.0 * (hi - lo)])
+
+
+def test_rerun_blueprint_has_one_plot_per_kind_of_series_and_a_framed_scene():
+    from labcore.viz import rerun_scene as rs
+
+    plots = rs.series_plots("series/episode_0", "episode_0")
+    assert [view.name for view in plots.contents] == [f"episode_0: {kind}" for kind in rs.SERIES_PLOTS]
+    view = rs.scene_view("episode_0", "episode_0", (np.array([0.0, 0.6, 0.2]), np.array([1.0, 1.2, 0.9])))
+    assert view.properties["EyeControls3D"] is not None

@@ -27,7 +27,8 @@ from typing import Iterator
 
 import numpy as np
 
-from labcore.viz.mujoco_geometry import VISIBLE_GROUPS, BodyTrajectory, VisualGeom, body_names, quat_to_matrix, visual_geoms
+from labcore.viz.mujoco_geometry import (VISIBLE_GROUPS, BodyTrajectory, VisualGeom, body_names, quat_to_matrix, visual_geoms,
+                                         workspace_view)
 
 PLANE_THICKNESS = 1e-3
 # Meshcat's cylinder axis is Y; MuJoCo's is Z. R_x(+90 deg) takes Y to Z.
@@ -139,20 +140,13 @@ def external_references(html: str) -> list[str]:
     return [html[max(0, m.start() - 40):m.end() + 60] for m in EXTERNAL_REFERENCE.finditer(html)]
 
 
-CAMERA_DIRECTION = np.array([1.0, 0.6, 0.75])
-"""World direction from the workspace centre to the camera: to the side of the arm, a little ahead of it and above (Meta-World's
-arms reach along +y, Robosuite's Panda along +x; both read well from here)."""
-
-
-def frame_camera(vis, trajectory: BodyTrajectory, direction: np.ndarray = CAMERA_DIRECTION, margin: float = 2.2) -> None:
-    """Aim Meshcat's orbit camera at the bodies' working volume (their 5th to 95th percentile box over the rollout),
-    from far enough away to see all of it, instead of Meshcat's default view of the whole floor."""
+def frame_camera(vis, trajectory: BodyTrajectory) -> None:
+    """Aim Meshcat's orbit camera at the robot's working volume (:func:`labcore.viz.mujoco_geometry.workspace_view`)
+    instead of Meshcat's default view of the whole floor."""
     import meshcat.transformations as tf
 
-    points = trajectory.xpos[:, 1:].reshape(-1, 3)  # body 0 is the world
-    lo, hi = np.percentile(points, [5, 95], axis=0)
-    centre, extent = (lo + hi) / 2, float(np.max(hi - lo))
-    offset = direction / np.linalg.norm(direction) * margin * max(extent, 0.3)
+    centre, eye = workspace_view(trajectory.xpos)
+    offset = eye - centre
     vis["/Cameras/default"].set_transform(tf.translation_matrix(centre))
     # the camera sits in a y-up frame below /Cameras/default: world (x, y, z) is (x, z, -y) there
     vis["/Cameras/default/rotated/<object>"].set_property("position", [float(offset[0]), float(offset[2]), float(-offset[1])])

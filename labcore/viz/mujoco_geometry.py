@@ -219,3 +219,23 @@ def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
 
     q = np.asarray(quat_wxyz, dtype=np.float64)
     return Rotation.from_quat(quat_wxyz_to_xyzw(q).reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+CAMERA_DIRECTION = np.array([1.0, 0.6, 0.75])
+"""World direction from the workspace centre to the camera: to the side of the arm, a little ahead of it and above
+(Meta-World's arms reach along +y, Robosuite's Panda along +x; both read well from here)."""
+
+
+def workspace_view(xpos: np.ndarray, direction: np.ndarray = CAMERA_DIRECTION, margin: float = 2.2) -> tuple[np.ndarray, np.ndarray]:
+    """``(look_target, eye_position)`` framing the bodies' working volume, for any viewer.
+
+    ``xpos: [K, nbody, 3]`` (a rollout's body positions, or ``[1, nbody, 3]`` for one
+    state); body 0 (the world) is left out. The target is the centre of the 5th to
+    95th percentile box of the positions; the eye sits along ``direction`` at
+    ``margin`` times the box's largest side (at least 0.3 m), so the robot fills the
+    view instead of the few pixels a viewer's default camera over the whole floor gives.
+    """
+    points = np.asarray(xpos, dtype=np.float64)[:, 1:].reshape(-1, 3)
+    lo, hi = np.percentile(points, [5, 95], axis=0)
+    centre, extent = (lo + hi) / 2, float(np.max(hi - lo))
+    return centre, centre + np.asarray(direction, float) / np.linalg.norm(direction) * margin * max(extent, 0.3)

@@ -169,15 +169,46 @@ def log_step_series(recording, prefix: str, steps: Sequence[int], series: Mappin
                 log_series(recording, f"{prefix}/{name}/{j}", steps, values[:, j], times)
 
 
-def side_by_side_blueprint(scenes: Sequence[str], series: Sequence[str] = (), names: Sequence[str] | None = None):
-    """3D views of ``scenes`` in a row, with time-series views of ``series`` (entity path prefixes) below."""
+SERIES_PLOTS = {
+    "actions": ["$origin/action/**", "$origin/abs_action_mean"],
+    "reward and success": ["$origin/reward", "$origin/success"],
+    "log-probabilities": ["$origin/log_prob/**", "$origin/log_prob_behaviour"],
+}
+"""One plot per kind of series (:func:`labcore.replay.episode_series` names them): actions in [-1, 1] never share an
+axis with rewards of 10 or log-probabilities of -50."""
+
+
+def series_plots(prefix: str, name: str):
+    """The time-series views of one rollout's series under ``prefix``: one per entry of :data:`SERIES_PLOTS`."""
+    import rerun.blueprint as rrb
+
+    return rrb.Vertical(*[rrb.TimeSeriesView(origin=prefix, contents=contents, name=f"{name}: {kind}")
+                          for kind, contents in SERIES_PLOTS.items()])
+
+
+def scene_view(scene: str, name: str, eye: tuple[np.ndarray, np.ndarray] | None = None):
+    """A 3D view of ``scene``; ``eye = (look_target, eye_position)`` (:func:`labcore.viz.mujoco_geometry.workspace_view`)
+    frames the robot instead of the whole floor."""
+    import rerun.blueprint as rrb
+
+    if eye is None:
+        return rrb.Spatial3DView(origin=scene, name=name)
+    target, position = eye
+    controls = rrb.EyeControls3D(position=[float(x) for x in position], look_target=[float(x) for x in target], eye_up=[0.0, 0.0, 1.0])
+    return rrb.Spatial3DView(origin=scene, name=name, eye_controls=controls)
+
+
+def side_by_side_blueprint(scenes: Sequence[str], series: Sequence[str] = (), names: Sequence[str] | None = None,
+                           eye: tuple[np.ndarray, np.ndarray] | None = None):
+    """3D views of ``scenes`` in a row (framed by ``eye`` when given), each rollout's plots (:func:`series_plots` of the
+    ``series`` prefixes) below."""
     import rerun.blueprint as rrb
 
     names = list(names or scenes)
-    views = rrb.Horizontal(*[rrb.Spatial3DView(origin=s, name=n) for s, n in zip(scenes, names)])
+    views = rrb.Horizontal(*[scene_view(s, n, eye) for s, n in zip(scenes, names)])
     if not series:
         return rrb.Blueprint(views, collapse_panels=True)
-    plots = rrb.Horizontal(*[rrb.TimeSeriesView(origin=s, name=n) for s, n in zip(series, names)])
+    plots = rrb.Horizontal(*[series_plots(s, n) for s, n in zip(series, names)])
     return rrb.Blueprint(rrb.Vertical(views, plots, row_shares=[3, 2]), collapse_panels=True)
 
 
