@@ -32,7 +32,8 @@ SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
 
 browser:
 	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the browser tests"; \
-		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium >/dev/null; }
+		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium >/dev/null \
+		|| echo "could not install chromium (apt-get failed): tests/test_browser.py will fail; install it by hand"; }
 
 test: install browser
 	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest
