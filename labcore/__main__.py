@@ -269,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     from labcore.parallel import raise_keyboard_interrupt_on_sigterm
 
     previous = raise_keyboard_interrupt_on_sigterm()  # `kill PID` stops workers and writes nothing, like Ctrl-C
+    # a process started in the background by a shell (`cmd &`, CI runners) inherits SIGINT *ignored*, and Python then
+    # installs no KeyboardInterrupt handler: restore it, so an interrupt stops the lab's commands wherever they run
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return args.func(args)
     except KeyboardInterrupt:
@@ -281,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":

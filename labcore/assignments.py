@@ -190,38 +190,49 @@ class TwoWayCheck:
     """The solution must earn every point, the untouched student version none, and still run to its end."""
 
     notebook: str
-    solution: GradeReport
+    solution: GradeReport | None
+    """``None`` when only the student version was graded (``two_way_check(..., solution=False)``)."""
     student: GradeReport
     defects: list[str]
 
     def summary(self) -> str:
-        rows = [f"{self.notebook}: solution {self.solution.total:g}/{self.solution.possible:g}, "
-                f"student as handed out {self.student.total:g}/{self.student.possible:g}"]
-        rows += [f"  {q}: solution {self.solution.scores.get(q, float('nan')):g}, stub {self.student.scores.get(q, float('nan')):g}"
-                 f" of {m:g}" for q, m in self.solution.max_scores.items()]
+        solution = f"solution {self.solution.total:g}/{self.solution.possible:g}" if self.solution else "solution not graded here"
+        rows = [f"{self.notebook}: {solution}, student as handed out {self.student.total:g}/{self.student.possible:g}"]
+        rows += [f"  {q}: solution {self.solution.scores.get(q, float('nan')) if self.solution else float('nan'):g}, "
+                 f"stub {self.student.scores.get(q, float('nan')):g} of {m:g}" for q, m in self.student.max_scores.items()]
         rows += [f"  DEFECT: {d}" for d in self.defects]
         return "\n".join(rows)
 
 
-def two_way_check(notebook: Path, out_root: Path = ASSIGNMENTS_DIR, timeout_s: float = DEFAULT_TIMEOUT_S) -> TwoWayCheck:
-    """Build one notebook's assignment, grade its solution and its student version, list every defect."""
+def two_way_check(notebook: Path, out_root: Path = ASSIGNMENTS_DIR, timeout_s: float = DEFAULT_TIMEOUT_S,
+                  solution: bool = True) -> TwoWayCheck:
+    """Build one notebook's assignment, grade its solution and its student version, list every defect.
+
+    ``solution=False`` grades only the student version (every question must score 0 and the
+    notebook must run to its end): the test suite does that for most lessons because it already
+    executes every solution notebook, hidden-test cells included, under nbval.
+    """
     notebook = Path(notebook)
     declared = questions(notebook)
     built = build(notebook, out_root)
-    # the two gradings are independent subprocesses, mostly on one core each: run them side by side
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        solution_job = pool.submit(grade, built.solution, built.autograder, timeout_s)
-        student_job = pool.submit(grade, built.student, built.autograder, timeout_s, True)
-        solution, student = solution_job.result(), student_job.result()
+    if solution:
+        # the two gradings are independent subprocesses, mostly on one core each: run them side by side
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            solution_job = pool.submit(grade, built.solution, built.autograder, timeout_s)
+            student_job = pool.submit(grade, built.student, built.autograder, timeout_s, True)
+            solution_result, student = solution_job.result(), student_job.result()
+    else:
+        solution_result, student = None, grade(built.student, built.autograder, timeout_s, True)
+    graded = (solution_result or student).max_scores
     defects = []
-    if set(solution.max_scores) != set(declared):
-        defects.append(f"graded questions {sorted(solution.max_scores)} differ from those declared {sorted(declared)}")
-    for q, points in solution.max_scores.items():
-        if solution.scores[q] < points:
-            defects.append(f"{q}: the solution earns {solution.scores[q]:g} of {points:g} (a test fails on the solution)")
+    if set(graded) != set(declared):
+        defects.append(f"graded questions {sorted(graded)} differ from those declared {sorted(declared)}")
+    for q, points in graded.items():
+        if solution_result is not None and solution_result.scores[q] < points:
+            defects.append(f"{q}: the solution earns {solution_result.scores[q]:g} of {points:g} (a test fails on the solution)")
         if student.scores.get(q, 0.0) > 0:
             defects.append(f"{q}: the stub earns {student.scores[q]:g} of {points:g} (a test passes without an answer)")
-    return TwoWayCheck(notebook.name, solution, student, defects)
+    return TwoWayCheck(notebook.name, solution_result, student, defects)
 
 
 def resolve_notebook(name: str, folder: Path = NOTEBOOKS_DIR) -> Path:

@@ -81,11 +81,16 @@ def test_a_notebook_without_questions_is_refused(tmp_path):
 
 @pytest.mark.parametrize("notebook", assignments.master_notebooks(), ids=lambda p: p.stem[:2])
 def test_lesson_two_way(notebook, tmp_path):
-    check = assignments.two_way_check(notebook, tmp_path)
+    """Every lesson's student version scores 0 and runs to its end. The solution side is graded by Otter for lesson 01
+    only: nbval already runs every solution notebook with its hidden-test cells (``python -m labcore assignments
+    check`` grades both sides of every lesson; it took about 17 minutes of this suite's time)."""
+    both_ways = notebook.name.startswith("01")
+    check = assignments.two_way_check(notebook, tmp_path, solution=both_ways)
     print(check.summary())
     assert not check.defects, check.summary()
-    assert check.solution.total == check.solution.possible > 0
-    assert check.student.total == 0
+    if both_ways:
+        assert check.solution.total == check.solution.possible > 0
+    assert check.student.total == 0 and check.student.possible > 0
 
 
 def test_a_grade_sheet_has_one_row_per_submission(tmp_path):
