@@ -1,7 +1,6 @@
 """What a student meets when things go wrong: interrupts, damaged or hostile files, outputs that already exist,
 and retraining in the same process."""
 
-import json
 import os
 import shutil
 import signal
