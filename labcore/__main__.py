@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
-import signal
 import sys
 
 from labcore.atomic import write_json_atomic
@@ -266,14 +265,11 @@ def main(argv: list[str] | None = None) -> int:
         from labcore.profiles import current_profile
 
         args.profile = current_profile()
-    from labcore.parallel import raise_keyboard_interrupt_on_sigterm
+    from labcore.parallel import interrupts_stop_the_process
 
-    previous = raise_keyboard_interrupt_on_sigterm()  # `kill PID` stops workers and writes nothing, like Ctrl-C
-    # a process started in the background by a shell (`cmd &`, CI runners) inherits SIGINT *ignored*, and Python then
-    # installs no KeyboardInterrupt handler: restore it, so an interrupt stops the lab's commands wherever they run
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return args.func(args)
+        with interrupts_stop_the_process():  # Ctrl-C or `kill PID` stops workers and writes nothing
+            return args.func(args)
     except KeyboardInterrupt:
         print(f"interrupted: `{args.command}` stopped; no result file was written (outputs are only ever renamed into place when complete).",
               file=sys.stderr)
@@ -282,10 +278,6 @@ def main(argv: list[str] | None = None) -> int:
         # damaged datasets (DatasetError) and checkpoints raise ValueErrors whose message names the file and the fix
         print(f"error: {err}", file=sys.stderr)
         return 2
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
-
 
 if __name__ == "__main__":
     sys.exit(main())

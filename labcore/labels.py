@@ -17,7 +17,8 @@ of rll-research/BPref), so "beta = 1" or "skip 0.1" means what it means there:
 
 * the stochastic teacher prefers ``a`` with probability
   ``sigmoid(beta (R_a - R_b))`` on the returns themselves. Meta-World segment
-  returns are in the hundreds, so B-Pref's ``beta = 1`` is nearly an oracle;
+  returns are large (a mean of about 48 for 64 steps on notebook 02's data), so
+  B-Pref's ``beta = 1`` is nearly an oracle;
   ``beta_scale="mean_abs_return"`` keeps the lab's earlier scaled teacher,
   ``sigmoid(beta (R_a - R_b) / R_bar)`` with ``R_bar`` the batch's mean absolute
   return, for which ``beta = 1`` is a genuinely noisy person;

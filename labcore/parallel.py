@@ -18,6 +18,7 @@ built) and adds what it lacks for interactive use:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import signal
 import sys
@@ -76,11 +77,22 @@ def map_in_workers(
     return results
 
 
-def raise_keyboard_interrupt_on_sigterm():
-    """Treat SIGTERM like Ctrl-C in this process, so the same clean-up runs (used by the command line);
-    returns the previous handler, to put back with ``signal.signal(signal.SIGTERM, previous)``."""
+@contextlib.contextmanager
+def interrupts_stop_the_process():
+    """Inside the block, Ctrl-C and SIGTERM both raise ``KeyboardInterrupt``, so the same clean-up runs; the previous
+    handlers come back on exit (the command line uses it; tests call the command line in-process).
 
-    def handler(signum, frame):  # noqa: ARG001 - signal handler signature
+    SIGINT is set explicitly because a process started in the background by a shell (``cmd &``, CI runners) inherits
+    it *ignored*, and Python then installs no ``KeyboardInterrupt`` handler of its own.
+    """
+
+    def on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
         raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
-    return signal.signal(signal.SIGTERM, handler)
+    previous_term = signal.signal(signal.SIGTERM, on_sigterm)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
+        signal.signal(signal.SIGINT, previous_int)

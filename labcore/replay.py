@@ -142,6 +142,13 @@ def log_rollout(recording, model, scene: str, series_prefix: str, rollout: Recor
     rs.log_step_series(recording, series_prefix, np.arange(1, length + 1), cut, segment.time[1:])
 
 
+def _workspace_eye(env, seed: int):
+    """``(look_target, eye_position)`` framing the robot as the episode with ``seed`` starts (a reset reseeds fully,
+    so the rollouts recorded afterwards are unchanged)."""
+    env.reset(seed=seed)
+    return workspace_view(mujoco_handles(env)[1].xpos[None])
+
+
 def _checked_policy(policy):
     if isinstance(policy, (str, os.PathLike)):
         from labcore.models import load_policy
@@ -166,9 +173,8 @@ def record_comparison(env_id: str, policies: Mapping[str, object], rrd_path: str
     job = EpisodeJob(spec, seed=benchmark_seed * 50 + goal, deterministic=True)  # the evaluation protocol's episode
     names = list(policies)
     keys = {name: safe_name(name, f"policy{i}") for i, name in enumerate(names)}  # entity paths take no spaces
-    env.reset(seed=job.seed)
     blueprint = rs.side_by_side_blueprint([keys[n] for n in names], [f"series/{keys[n]}" for n in names], names=names,
-                                          eye=workspace_view(mujoco_handles(env)[1].xpos[None]))
+                                          eye=_workspace_eye(env, job.seed))
     out = {}
     with rs.recording_file(rrd_path, f"compare-{env_id.split('/')[-1]}-goal{goal}", blueprint=blueprint) as recording:
         for name in names:
@@ -201,9 +207,8 @@ def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int
     model, _ = mujoco_handles(env)
     loaded = {name: _checked_policy(p) for name, p in policies.items()}
     sides = {"preferred": (episode_w, window_w), "rejected": (episode_l, window_l)}
-    env.reset(seed=episode_w.job.seed)
     blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides),
-                                          eye=workspace_view(mujoco_handles(env)[1].xpos[None]))
+                                          eye=_workspace_eye(env, episode_w.job.seed))
     out = {}
     with rs.recording_file(rrd_path, "preference-pair", blueprint=blueprint) as recording:
         lines = [f"label: P(preferred segment first) = {label:g}"]
@@ -240,9 +245,8 @@ def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: st
     import rerun.blueprint as rrb
 
     env = make_env_from_spec(EnvSpec(env_id, goal=0, benchmark_seed=seed, max_episode_steps=max_episode_steps))
-    model, data = mujoco_handles(env)
-    env.reset(seed=episode_seed(seed, 0))
-    eye = workspace_view(data.xpos[None])
+    model, _ = mujoco_handles(env)
+    eye = _workspace_eye(env, episode_seed(seed, 0))
     blueprint = rrb.Blueprint(rrb.Tabs(*[rrb.Horizontal(rs.scene_view(s, s, eye), rs.series_plots(f"series/{s}", s), column_shares=[3, 2])
                                          for s in scenes]), collapse_panels=True)
     out = []
