@@ -22,7 +22,9 @@ $(STAMP): environment.txt pyproject.toml
 
 # Rooted at the checkout, so runs/ (recordings, datasets) and assets/ are in the file browser; opens on lesson 01.
 # --allow-root only when started as root (containers), where JupyterLab refuses to start without it.
-LAB_FLAGS ?= --ServerApp.root_dir=$(CURDIR) $(if $(filter 0,$(shell id -u)),--allow-root)
+# jupyter_server_config.json: the lab's pages may connect only to this machine (JupyterLab, the live Rerun viewer's
+# local gRPC server): no news or update checks, and the Rerun viewer's own version check is refused by the browser.
+LAB_FLAGS ?= --ServerApp.root_dir=$(CURDIR) --config=$(CURDIR)/jupyter_server_config.json $(if $(filter 0,$(shell id -u)),--allow-root)
 
 lab: install
 	$(BIN)/jupyter lab $(LAB_FLAGS) notebooks/01_likelihood_mismatch_and_regret.ipynb

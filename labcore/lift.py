@@ -21,22 +21,27 @@ initial joint noise.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
 
+from labcore.policies import scripted_policy
 from labcore.ppl_study import STUDY_METHODS, StudyScale, run_ppl_study
 from labcore.profiles import PROFILES
 from labcore.reproduce import ReproduceScale, reproduce_dpo
+from labcore.rollouts import PolicySpec, evaluate
 
 LIFT_ID = "robosuite/Lift"
 LIFT_STEPS = 100
 """Control steps per episode (5 s at 20 Hz)."""
 
-LIFT_LOG_STD = -2.0
-"""The BC policy's fixed log std on Lift (std 0.14). Meta-World's -1 (std 0.37) makes its stochastic rollouts
-about as noisy as the scripted controller at noise 0.3, which lifts the cube 14% of the time (see the
-calibration file): almost no successful rollouts, so no success-versus-failure pairs."""
+LIFT_LOG_STD = -1.6
+"""The BC policy's fixed log std on Lift (std 0.20), which sets how often the reference's stochastic rollouts fail, and so
+how many success-versus-failure pairs DPO gets. With the paper-scale clone of controller v2, 100 rollouts succeed 100%
+of the time at log std -2 (std 0.14; the paper profile then had 133 such pairs of 4,000, and no method left the
+ceiling), 84% at -1.6, 74% at -1.4 and 42% at -1.2. Meta-World's -1 (std 0.37) would leave almost no successes."""
+
 
 DPO_SCALES = {
     "smoke": ReproduceScale(demos=30, bc_epochs=100, rollouts=20, pairs_per_rollout=5, epochs=2, eval_seeds=1, eval_goals=4,
@@ -50,7 +55,12 @@ DPO_SCALES = {
 demonstrations and rollouts (Meta-World: 2,500 and 1,000) and PPO 30 rounds of 32 episodes (the course report's 60 x 64
 would take about 40 minutes alone); evaluation is 200 episodes per method. BC trains for 150 epochs, not
 Meta-World's 60: on Lift's 10-20 thousand steps, 60 epochs left BC at 10% success and 150 reached 98%
-(200 demonstrations, 50 evaluation episodes; measured while choosing these sizes)."""
+(200 demonstrations, 50 evaluation episodes; measured while choosing these sizes).
+
+With the first scripted controller (aiming at the cube's centre, holding still to grasp) the paper profile's BC
+reached only 37% (200 episodes) although 200 demonstrations gave 98%: see :class:`labcore.policies.LiftScripted`
+for why, and ``python -m labcore.benchmarks.lift_reference`` for the measurements. With the controller aiming below
+the centre, BC from 400 demonstrations succeeds in all 200 episodes (the committed paper-profile result)."""
 
 STUDY_SCALES = {
     "smoke": StudyScale(tasks=(LIFT_ID,), episodes=8, pairs=40, bc_epochs=2, epochs=1, seeds=1, eval_seeds=1, eval_goals=3,
@@ -65,10 +75,20 @@ STUDY_SCALES = {
 
 def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True,
                             rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None, with_study: bool = True) -> dict:
-    """The DPO pipeline on Lift and (``with_study``) the CPL/PPL study; one result record."""
+    """The DPO pipeline on Lift, the scripted controller on the same evaluation episodes (``scripted_controller``: the
+    ceiling BC is measured against) and (``with_study``) the CPL/PPL study; one result record."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
-    result = reproduce_dpo(LIFT_ID, profile, DPO_SCALES[profile], "robosuite-dpo", seed, workers, progress, rrd_dir, policy_dir)
+    scale = DPO_SCALES[profile]
+    result = reproduce_dpo(LIFT_ID, profile, scale, "robosuite-dpo", seed, workers, progress, rrd_dir, policy_dir)
+    clock = time.perf_counter()
+    if progress:
+        print(f"[check] the scripted controller (noise 0) on the same {scale.eval_seeds} x {scale.eval_goals} evaluation episodes", flush=True)
+    scripted = evaluate(LIFT_ID, PolicySpec("scripted", 0.0), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers,
+                        max_episode_steps=scale.max_episode_steps, progress=progress)
+    result["scripted_controller"] = {"policy_id": scripted_policy(LIFT_ID, 0.0).policy_id, **scripted.as_dict()}
+    result["timings_s"]["scripted_evaluation"] = time.perf_counter() - clock
+    result["total_s"] = float(sum(result["timings_s"].values()))
     if with_study:
         if progress:
             print("[study] CPL and PPL on homogeneous and heterogeneous Lift data", flush=True)

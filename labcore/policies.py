@@ -272,9 +272,23 @@ class LiftScripted:
     * **reach** while horizontally farther than ``descend_radius``: go to a
       point ``hover`` metres above the cube, gripper open;
     * **descend** while above the cube's centre by more than ``z_tolerance``
-      (or off-centre by more than ``xy_tolerance``): go to the cube's centre,
-      gripper open;
-    * **grasp** at the cube: close the gripper and hold still.
+      (or off-centre by more than ``xy_tolerance``): go to ``grasp_depth``
+      below the cube's centre, gripper open;
+    * **grasp** at the cube: close the gripper and keep going to the same point.
+
+    Why below the centre, and why keep moving while grasping: an expert that
+    aims at the centre and holds still to grasp commands almost no motion
+    (``gain * z_tolerance = 0.1``) just above the grasp zone, where the gripper
+    command jumps from open to closed. A clone fitted to such demonstrations
+    averages across the jump, and its deterministic mean can come to rest
+    there: fingers open, never grasping. With 400 noisy demonstrations BC
+    failed 126 of 200 evaluation episodes, 118 of them at rest in that spot
+    (while 200 demonstrations happened to give 98%;
+    ``assets/results/lift_reference.json``). Aiming ``grasp_depth`` lower keeps
+    the command at ``gain * (z_tolerance + grasp_depth) = 0.25`` or more there,
+    and the same BC recipe succeeds in all 200 (``robosuite-dpo_paper.json``).
+    ``LiftScripted(noise, grasp_depth=0.0, hold_to_grasp=True)`` is that first
+    controller (:data:`LIFT_CONTROLLERS` ``"v1"``), kept to reproduce the finding.
 
     Position commands are ``clip(gain * error, -1, 1)`` for OSC_POSE's position
     deltas (full scale 5 cm per step). The rotation command steers the gripper
@@ -290,13 +304,16 @@ class LiftScripted:
     """Gripper pointing down (180 degrees about x), ``x, y, z, w``: the orientation at reset."""
 
     def __init__(self, noise_std: float, gain: float = 10.0, rot_gain: float = 0.5, hover: float = 0.06, descend_radius: float = 0.02,
-                 xy_tolerance: float = 0.01, z_tolerance: float = 0.01, grasp_width: float = 0.075, lift_to: float = 1.0):
+                 xy_tolerance: float = 0.01, z_tolerance: float = 0.01, grasp_width: float = 0.075, lift_to: float = 1.0,
+                 grasp_depth: float = 0.015, hold_to_grasp: bool = False):
         if not np.isfinite(noise_std) or noise_std < 0:
             raise ValueError(f"noise_std must be a finite number >= 0; got {noise_std}.")
         self.noise_std = float(noise_std)
         self.gain, self.rot_gain, self.hover, self.descend_radius = gain, rot_gain, hover, descend_radius
         self.xy_tolerance, self.z_tolerance, self.grasp_width, self.lift_to = xy_tolerance, z_tolerance, grasp_width, lift_to
-        self.policy_id = f"scripted/lift/noise={self.noise_std:g}"
+        self.grasp_depth, self.hold_to_grasp = grasp_depth, hold_to_grasp
+        version = "v1" if (grasp_depth, hold_to_grasp) == (0.0, True) else "v2" if (grasp_depth, hold_to_grasp) == (0.015, False) else "custom"
+        self.policy_id = f"scripted/lift-{version}/noise={self.noise_std:g}"
 
     def phase(self, obs: np.ndarray) -> str:
         """``'lift'``, ``'reach'``, ``'descend'`` or ``'grasp'`` (see the class docstring)."""
@@ -325,13 +342,13 @@ class LiftScripted:
         obs = np.asarray(obs, dtype=np.float64)
         eef, cube = obs[self.EEF], obs[self.CUBE]
         phase = self.phase(obs)
-        target, gripper = cube.copy(), -1.0
+        target, gripper = cube - [0.0, 0.0, self.grasp_depth], -1.0  # descend (and grasp): aim below the centre
         if phase == "lift":
             target[2], gripper = self.lift_to, 1.0
         elif phase == "reach":
             target[2] = cube[2] + self.hover
         elif phase == "grasp":
-            target, gripper = eef, 1.0
+            target, gripper = (eef if self.hold_to_grasp else target), 1.0
         mean = np.zeros(7)
         mean[:3] = np.clip(self.gain * (target - eef), -1.0, 1.0)
         mean[3:6] = self.rotation_command(obs[self.EEF_QUAT])
@@ -346,8 +363,18 @@ def mixture_policy(env_id: str, epsilon: float, noise_std: float = 0.1, distract
     return UniformMixtureScriptedPolicy(env_id[len("metaworld/"):], epsilon, noise_std, distractor)
 
 
-def scripted_policy(env_id: str, noise_std: float) -> BehaviourPolicy:
-    """The scripted expert the lab uses for ``env_id``, with Gaussian noise ``noise_std``."""
+LIFT_CONTROLLERS = {"v1": {"grasp_depth": 0.0, "hold_to_grasp": True}, "v2": {}}
+"""Lift's scripted controllers by name: ``v1`` aimed at the cube's centre and held still to grasp; ``v2`` (the default)
+aims 1.5 cm below and keeps moving (:class:`LiftScripted` says why)."""
+
+
+def scripted_policy(env_id: str, noise_std: float, variant: str | None = None) -> BehaviourPolicy:
+    """The scripted expert the lab uses for ``env_id``, with Gaussian noise ``noise_std`` (``variant``: a named earlier
+    version, only ``robosuite/Lift``'s :data:`LIFT_CONTROLLERS`)."""
+    if variant is not None:
+        if env_id != "robosuite/Lift" or variant not in LIFT_CONTROLLERS:
+            raise ValueError(f"no scripted variant {variant!r} for {env_id!r}; robosuite/Lift has {', '.join(LIFT_CONTROLLERS)}.")
+        return LiftScripted(noise_std, **LIFT_CONTROLLERS[variant])
     if env_id.startswith("metaworld/"):
         return NoisyScriptedPolicy(env_id[len("metaworld/"):], noise_std)
     if env_id.startswith("dmc/point_mass-"):

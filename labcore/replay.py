@@ -50,12 +50,54 @@ class RecordedRollout:
     trajectory: BodyTrajectory
 
 
-def rollout_with_poses(env, policy, job: EpisodeJob) -> RecordedRollout:
-    """Run ``job`` with ``policy`` in ``env`` and capture the body poses after the reset and each step."""
+def rollout_with_poses(env, policy, job: EpisodeJob, on_pose=None) -> RecordedRollout:
+    """Run ``job`` with ``policy`` in ``env`` and capture the body poses after the reset and each step.
+
+    ``on_pose(step, time, xpos, xquat)``, if given, is called with each capture as it happens (live streaming).
+    """
     _, data = mujoco_handles(env)
     recorder = PoseRecorder()
-    episode = run_episode(env, policy, job, on_step=lambda t: recorder.capture(data, t))
+
+    def capture(t: int) -> None:
+        recorder.capture(data, t)
+        if on_pose is not None:
+            on_pose(t, float(data.time), np.array(data.xpos), np.array(data.xquat))
+
+    episode = run_episode(env, policy, job, on_step=capture)
     return RecordedRollout(episode, recorder.trajectory())
+
+
+def streamed_rollout(recording, model, scene: str, series_prefix: str, env, policy, job: EpisodeJob,
+                     log_probs_of=None, pace: float = 1.0) -> RecordedRollout:
+    """A rollout whose scene goes to ``recording`` (and its live viewer) step by step as it is simulated; the per-step
+    series follow when the episode ends. ``pace`` slows the loop to ``pace`` times simulated time (0: as fast as it runs),
+    so that a student sees the motion at its own speed.
+
+    ``log_probs_of(episode) -> {name: [T]}`` adds log-probability series. The file holds the same entities and timelines
+    as :func:`log_rollout`'s, written row by row instead of column by column.
+    """
+    from labcore.viz import rerun_scene as rs
+
+    rs.log_model(recording, model, scene, visual_geom_groups(job.env.env_id))
+    started, first_time = time.monotonic(), None
+
+    def on_pose(step: int, sim_time: float, xpos: np.ndarray, xquat: np.ndarray) -> None:
+        nonlocal first_time
+        rs.log_pose(recording, model, scene, step, sim_time, xpos, xquat)
+        rs.push_live(recording)
+        first_time = sim_time if first_time is None else first_time
+        lag = pace * (sim_time - first_time) - (time.monotonic() - started)
+        if lag > 0:
+            time.sleep(lag)
+
+    rollout = rollout_with_poses(env, policy, job, on_pose)
+    recording.reset_time()  # what is logged next (another scene's static geometry) belongs to no step
+    rs.log_end_effector_path(recording, model, scene, rollout.trajectory)
+    traj = rollout.trajectory
+    rs.log_step_series(recording, series_prefix, traj.step[1:], episode_series(rollout.episode, log_probs_of(rollout.episode) if log_probs_of else None),
+                       traj.time[1:])
+    rs.push_live(recording)
+    return rollout
 
 
 def replay_states(episode: Episode, env, steps: int | None = None) -> Iterator[int]:
@@ -225,9 +267,13 @@ def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int
 
 
 def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: str | os.PathLike, html_path: str | os.PathLike | None = None,
-                    seed: int = 0, deterministic: bool | None = None, max_episode_steps: int = 150, progress: bool = True) -> list[RecordedRollout]:
+                    seed: int = 0, deterministic: bool | None = None, max_episode_steps: int = 150, progress: bool = True,
+                    live=None) -> list[RecordedRollout]:
     """Rollouts of ``policy`` on goals ``0..episodes-1`` of benchmark seed ``seed``: one scene per episode in ``rrd_path``,
     and with ``html_path`` one Meshcat page that animates them back to back.
+
+    With ``live`` (:func:`labcore.viz.notebook.live_viewer`), each scene also streams
+    to that viewer step by step, at the simulation's own speed, while it is saved.
 
     Deterministic by default for checkpoints without added noise (the evaluation
     protocol); scripted experts and noisy policies sample with the episode seed.
@@ -250,13 +296,21 @@ def record_rollouts(env_id: str, policy: PolicySpec, episodes: int, rrd_path: st
     blueprint = rrb.Blueprint(rrb.Tabs(*[rrb.Horizontal(rs.scene_view(s, s, eye), rs.series_plots(f"series/{s}", s), column_shares=[3, 2])
                                          for s in scenes]), collapse_panels=True)
     out = []
-    with rs.recording_file(rrd_path, f"record-{env_id.split('/')[-1]}", blueprint=blueprint) as recording:
+
+    def own_log_prob(episode: Episode) -> dict:
+        return {"own_at_executed": log_prob_series(episode, behaviour, at="executed")} if hasattr(behaviour, "log_prob") else {}
+
+    with rs.recording_file(rrd_path, f"record-{env_id.split('/')[-1]}", blueprint=blueprint, live=live,
+                           application_id="labcore-rollouts") as recording:
         for i in tqdm(range(episodes), desc=f"recording {env_id}", disable=not progress):
             spec = EnvSpec(env_id, goal=i % 50, benchmark_seed=seed + i // 50, max_episode_steps=max_episode_steps)
             set_goal(env, spec)
-            rollout = rollout_with_poses(env, behaviour, EpisodeJob(spec, seed=episode_seed(seed, i), deterministic=deterministic))
-            logp = {"own_at_executed": log_prob_series(rollout.episode, behaviour, at="executed")} if hasattr(behaviour, "log_prob") else {}
-            log_rollout(recording, model, scenes[i], f"series/{scenes[i]}", rollout, logp)
+            job = EpisodeJob(spec, seed=episode_seed(seed, i), deterministic=deterministic)
+            if live is None:
+                rollout = rollout_with_poses(env, behaviour, job)
+                log_rollout(recording, model, scenes[i], f"series/{scenes[i]}", rollout, own_log_prob(rollout.episode))
+            else:
+                rollout = streamed_rollout(recording, model, scenes[i], f"series/{scenes[i]}", env, behaviour, job, own_log_prob)
             out.append(rollout)
     if html_path is not None:
         from labcore.viz.meshcat_scene import rollout_html

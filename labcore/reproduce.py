@@ -28,6 +28,7 @@ preference accuracy and mean absolute action mean; plus wall times per stage.
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -90,13 +91,27 @@ PREFERENCE_METHODS = {
 }
 
 
-def curve_loggers(rrd_dir: str | Path | None, env_id: str, profile: str, method: str) -> list:
-    """A Rerun logger for ``<rrd_dir>/<task>_<profile>_<method>.rrd``, or none without ``rrd_dir``."""
+def curve_loggers(rrd_dir: str | Path | None, env_id: str, profile: str, method: str, last_epoch: int | None = None, live=None) -> list:
+    """A Rerun logger for ``<rrd_dir>/<task>_<profile>_<method>.rrd`` (streaming to ``live`` too), or none without ``rrd_dir``."""
     if rrd_dir is None:
         return []
     from labcore.viz.rerun_metrics import RerunMetricsLogger
 
-    return [RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_{method}.rrd", recording_name=method)]
+    return [RerunMetricsLogger(Path(rrd_dir) / f"{env_id.split('/')[-1]}_{profile}_{method}.rrd", recording_name=method,
+                               last_epoch=last_epoch, live=live)]
+
+
+@contextlib.contextmanager
+def closing_loggers(callbacks: list):
+    """Close the loggers after the block: their files are kept if it succeeded, deleted if it raised (or was interrupted)."""
+    try:
+        yield callbacks
+    except BaseException:
+        for cb in callbacks:
+            cb.close(keep=False)
+        raise
+    for cb in callbacks:
+        cb.close()
 
 
 def reproduce_metaworld_dpo(
@@ -170,40 +185,35 @@ def reference_rollouts_and_pairs(env_id: str, reference, scale: ReproduceScale, 
 
 
 def train_preference_method(name: str, reference, prefs: PreferenceData, scale: ReproduceScale, seed: int = 0, epochs: int | None = None,
-                            loss_fn=None, rrd_dir: str | Path | None = None, env_id: str = "", profile: str = "", progress: bool = True):
+                            loss_fn=None, rrd_dir: str | Path | None = None, env_id: str = "", profile: str = "", progress: bool = True,
+                            live=None):
     """Stage 4a: one of ``PREFERENCE_METHODS`` on the decisive pairs; returns the :class:`TrainingResult`.
 
     ``loss_fn(logp_w, logp_l, ref_w, ref_l) -> [B]`` replaces the library's loss of that
     method (a student's own DPO, say) in the same trainer; ``epochs`` overrides the scale's.
+    ``live`` (:func:`labcore.viz.notebook.live_viewer`) shows the curves epoch by epoch
+    while they are saved under ``rrd_dir``.
     """
     if name not in PREFERENCE_METHODS:
         raise ValueError(f"unknown preference method {name!r}; choose from {', '.join(PREFERENCE_METHODS)}.")
-    callbacks = curve_loggers(rrd_dir, env_id, profile, name)
-    try:
-        cfg = PreferenceConfig(epochs=scale.epochs if epochs is None else epochs, seed=seed, **PREFERENCE_METHODS[name])
+    cfg = PreferenceConfig(epochs=scale.epochs if epochs is None else epochs, seed=seed, **PREFERENCE_METHODS[name])
+    with closing_loggers(curve_loggers(rrd_dir, env_id, profile, name, cfg.epochs, live)) as callbacks:
         return train_preferences(reference, prefs.data, prefs.index, cfg, on_epoch=callbacks, progress=progress, loss_fn=loss_fn)
-    finally:
-        for cb in callbacks:
-            cb.close()
 
 
 def train_rlhf(reference, prefs: PreferenceData, scale: ReproduceScale, env_id: str, seed: int = 0, workers: int | None = None,
-               rrd_dir: str | Path | None = None, profile: str = "", progress: bool = True) -> dict:
+               rrd_dir: str | Path | None = None, profile: str = "", progress: bool = True, live=None) -> dict:
     """Stage 4b: a Bradley-Terry reward model on every strict pair, then RWR (offline) and PPO (online) on it.
 
-    Returns ``{"reward_history", "rlhf_rwr": policy, "rlhf_ppo": policy, "ppo_history"}``.
+    Returns ``{"reward_history", "rlhf_rwr": policy, "rlhf_ppo": policy, "ppo_history"}``; ``live`` streams PPO's curves.
     """
     rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed)
     reward_model, reward_history = train_reward_model(prefs.data, prefs.strict_index, rlhf_cfg, progress)
     rwr_policy, _ = rwr_finetune(reference, prefs.data, reward_model, rlhf_cfg, progress)
-    callbacks = curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo")
-    try:
-        ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,
-                            max_episode_steps=scale.max_episode_steps)
+    ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,
+                        max_episode_steps=scale.max_episode_steps)
+    with closing_loggers(curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo", ppo_cfg.iterations, live)) as callbacks:
         ppo_policy, ppo_history = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
-    finally:
-        for cb in callbacks:
-            cb.close()
     return {"reward_history": reward_history, "rlhf_rwr": rwr_policy, "rlhf_ppo": ppo_policy, "ppo_history": ppo_history}
 
 

@@ -43,6 +43,8 @@ class PolicySpec:
     """``mixture``: probability of the distractor at each step."""
     distractor: str = "uniform"
     """``mixture``: ``uniform`` (a uniform random action) or ``reverse`` (the expert's hand motion reversed)."""
+    variant: str | None = None
+    """``scripted``: a named earlier version of the expert (``robosuite/Lift``: ``"v1"``); ``None`` is the current one."""
 
     @staticmethod
     def parse(text: str, noise_std: float | None = None) -> "PolicySpec":
@@ -58,7 +60,7 @@ class PolicySpec:
 
     def build(self, env_id: str) -> BehaviourPolicy:
         if self.kind == "scripted":
-            return scripted_policy(env_id, self.noise_std or 0.0)
+            return scripted_policy(env_id, self.noise_std or 0.0, self.variant)
         if self.kind == "mixture":
             return mixture_policy(env_id, float(self.epsilon), 0.1 if self.noise_std is None else self.noise_std, self.distractor)
         if self.kind == "checkpoint":
@@ -320,19 +322,22 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
     return float(ci.low), float(ci.high)
 
 
+def evaluation_jobs(env_id: str, n_seeds: int, n_goals: int = GOALS_PER_SEED, first_seed: int = 0, max_episode_steps: int = 150) -> list[EpisodeJob]:
+    """The evaluation protocol's episodes: deterministic, goals ``0..n_goals-1`` of benchmark seeds ``first_seed..``, seed-major."""
+    check_env_id(env_id)
+    if n_seeds < 1 or not (1 <= n_goals <= GOALS_PER_SEED):
+        raise ValueError(f"need n_seeds >= 1 and 1 <= n_goals <= {GOALS_PER_SEED}; got {n_seeds}, {n_goals}.")
+    return [EpisodeJob(EnvSpec(env_id, goal=g, benchmark_seed=s, max_episode_steps=max_episode_steps), seed=s * GOALS_PER_SEED + g, deterministic=True)
+            for s in range(first_seed, first_seed + n_seeds) for g in range(n_goals)]
+
+
 def evaluate(
     env_id: str, policy: PolicySpec, n_seeds: int, n_goals: int = GOALS_PER_SEED, first_seed: int = 0,
     workers: int | None = None, max_episode_steps: int = 150, progress: bool = True,
 ) -> EvaluationResult:
     """The evaluation protocol: deterministic actions on ``n_seeds x n_goals`` goal configurations."""
-    check_env_id(env_id)
-    if n_seeds < 1 or not (1 <= n_goals <= GOALS_PER_SEED):
-        raise ValueError(f"need n_seeds >= 1 and 1 <= n_goals <= {GOALS_PER_SEED}; got {n_seeds}, {n_goals}.")
-    jobs = [
-        EpisodeJob(EnvSpec(env_id, goal=g, benchmark_seed=s, max_episode_steps=max_episode_steps), seed=s * GOALS_PER_SEED + g, deterministic=True)
-        for s in range(first_seed, first_seed + n_seeds) for g in range(n_goals)
-    ]
-    episodes = run_jobs(jobs, [policy], workers=workers, desc=f"evaluating on {env_id}", progress=progress)
+    episodes = run_jobs(evaluation_jobs(env_id, n_seeds, n_goals, first_seed, max_episode_steps), [policy], workers=workers,
+                        desc=f"evaluating on {env_id}", progress=progress)
     successes = np.array([ep.succeeded for ep in episodes])
     return EvaluationResult(
         success_rate=float(successes.mean()), ci95=wilson_interval(int(successes.sum()), len(successes)),

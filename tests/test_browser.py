@@ -63,3 +63,168 @@ def test_the_meshcat_page_draws_the_robot_plays_and_stays_offline(tmp_path, brow
           f"{moved:.1%} of the pixels changed in one second")
     assert red.mean() > 0.015, f"only {red.mean():.2%} of the view shows the arm"
     assert moved > 0.002, "the animation does not play on open"
+
+
+LIVE_NOTEBOOK_CELLS = [
+    "from labcore.viz.notebook import live_viewer\nviewer = live_viewer(height=420)\nprint('live viewer:', viewer is not None)",
+    # a real trainer on small real data; the callback's pause stands in for the seconds an epoch of a real task takes.
+    # A student starts training whenever they like: here once the test has seen the viewer drawn (it writes `go`)
+    """import time
+from pathlib import Path
+while not Path("go").exists():
+    time.sleep(0.2)
+import numpy as np, torch
+from labcore.labels import report_rule_pairs
+from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
+from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.viz.rerun_metrics import RerunMetricsLogger
+episodes = run_jobs(collection_jobs("dmc/point_mass-easy", 12, seed=0, max_episode_steps=30, policy_indices=[i % 2 for i in range(12)]),
+                    [PolicySpec("scripted", 0.1), PolicySpec("scripted", 0.8)], workers=1, progress=False)
+for i, e in enumerate(episodes):
+    e.episode_id = i
+    e.success[:] = e.job.policy_index == 0
+pairs = report_rule_pairs(episodes, 4, np.random.default_rng(0))
+data = EpisodeTensors.from_episodes(episodes)
+torch.manual_seed(0)
+reference = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=4, act_dim=2, hidden=(32, 32)))
+EPOCHS = 24
+logger = RerunMetricsLogger("curves.rrd", recording_name="dpo-live", last_epoch=EPOCHS, live=viewer)
+def paced(epoch, metrics):
+    print(f"epoch {epoch}", flush=True)
+    time.sleep(1.0)
+train_preferences(reference, data, PairIndex.from_pairs(pairs, episodes, data.obs.shape[1]),
+                  PreferenceConfig(method="dpo", epochs=EPOCHS, batch_size=8, lr=3e-3), on_epoch=[logger, paced], progress=False)
+logger.close()
+print("training done")""",
+    """from labcore.replay import record_rollouts
+record_rollouts("metaworld/bin-picking-v3", PolicySpec("scripted", 0.0), 1, "scene.rrd", max_episode_steps=80, progress=False, live=viewer)
+print("rollout done")""",
+]
+
+
+@pytest.fixture(scope="module")
+def jupyterlab(tmp_path_factory):
+    """A JupyterLab server as `make lab` starts it (its config file; not headless: kernels show viewers) on a free port."""
+    import json
+    import os
+    import secrets
+    import socket
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("lab")
+    cells = [{"cell_type": "code", "metadata": {}, "source": c, "outputs": [], "execution_count": None} for c in LIVE_NOTEBOOK_CELLS]
+    notebook = {"cells": cells, "metadata": {"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}},
+                "nbformat": 4, "nbformat_minor": 5}
+    (root / "live.ipynb").write_text(json.dumps(notebook))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    token = secrets.token_hex(16)
+    env = {k: v for k, v in os.environ.items() if k != "LAB_HEADLESS"}
+    log = open(root / "server.log", "w")
+    config = Path(__file__).resolve().parents[1] / "jupyter_server_config.json"
+    server = subprocess.Popen([sys.executable, "-m", "jupyter", "lab", "--no-browser", "--ServerApp.ip=127.0.0.1", f"--ServerApp.port={port}",
+                               f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={root}", f"--config={config}",
+                               "--LabApp.expose_app_in_browser=True", "--allow-root"],
+                              env=env, cwd=root, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield f"http://127.0.0.1:{port}", token, root
+    finally:
+        server.terminate()  # the server shuts its kernels down
+        try:
+            server.wait(20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        log.close()
+
+
+def _coloured(pixels: np.ndarray) -> np.ndarray:
+    """Strongly coloured pixels, ``[H, W]``: Rerun draws series in saturated colours on grey panels."""
+    return pixels.max(axis=-1) - pixels.min(axis=-1) > 0.25
+
+
+KERNEL_CONNECTED = ("() => { const w = window.jupyterapp && window.jupyterapp.shell.currentWidget; const k = w && w.sessionContext && "
+                    "w.sessionContext.session && w.sessionContext.session.kernel; return !!k && k.connectionStatus === 'connected'; }")
+
+
+def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inline_rerun_viewer(browser, jupyterlab):
+    """``LAB_BROWSER_SHOTS=DIR`` keeps the screenshots the test looked at."""
+    import os
+
+    import matplotlib.image
+
+    base, token, root = jupyterlab
+    page = browser.new_page(viewport={"width": 1200, "height": 1000})
+    page.set_default_timeout(60_000)
+    requests, refused, problems = [], [], []
+    page.on("request", lambda r: requests.append(r.url))
+    page.on("requestfailed", lambda r: refused.append(r.url) if "ERR_BLOCKED_BY_CSP" in (r.failure or "") else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    started = time.monotonic()
+    for _ in range(120):  # the server takes a few seconds to listen
+        try:
+            page.goto(f"{base}/lab/tree/live.ipynb?token={token}")
+            break
+        except Exception:
+            time.sleep(0.5)
+    page.wait_for_function(KERNEL_CONNECTED, timeout=90_000)
+    # not awaited: the command's promise settles only when every cell has run
+    page.evaluate("() => { window.jupyterapp.commands.execute('notebook:run-all-cells'); }")
+    print(f"[browser test] JupyterLab open after {time.monotonic() - started:.0f} s", flush=True)
+    page.wait_for_selector(".rerun_notebook canvas", timeout=180_000)
+    print(f"[browser test] viewer canvas after {time.monotonic() - started:.0f} s", flush=True)
+    canvas = page.locator(".rerun_notebook canvas").first
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and _pixels(canvas.screenshot()).std() < 0.02:  # until the viewer has drawn its panels
+        time.sleep(1.0)
+    loaded = time.monotonic() - started
+    before = _coloured(_pixels(canvas.screenshot()))  # the viewer's own colours, before any curve
+    (root / "go").write_text("")  # the training cell starts now, so the test sees the curves grow from the first epoch
+
+    def outputs() -> str:
+        """What the cells printed (their outputs, not their sources)."""
+        return page.eval_on_selector_all(".jp-OutputArea-output", "els => els.map(e => e.innerText).join('\\n')")
+
+    def epoch_shown() -> tuple[int, str]:
+        text = outputs()
+        return max([int(line.split()[1]) for line in text.splitlines() if line.startswith("epoch ")] or [-1]), text
+
+    curves: list[tuple[int, float]] = []
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        epoch, text = epoch_shown()
+        shot = _pixels(canvas.screenshot())
+        new = (_coloured(shot) & ~before)[int(0.12 * shot.shape[0]):int(0.75 * shot.shape[0])]  # plot areas, legends left out
+        curves.append((epoch, float(new.any(axis=0).mean())))  # share of x positions the curves have reached
+        if os.environ.get("LAB_BROWSER_SHOTS"):
+            matplotlib.image.imsave(Path(os.environ["LAB_BROWSER_SHOTS"]) / f"curves_{len(curves):02d}_epoch{epoch}.png", shot)
+        if "training done" in text:
+            break
+        time.sleep(0.3)
+    deadline = time.monotonic() + 120
+    while "rollout done" not in outputs() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(2.0)
+    scene = _pixels(canvas.screenshot())
+    if os.environ.get("LAB_BROWSER_SHOTS"):
+        matplotlib.image.imsave(Path(os.environ["LAB_BROWSER_SHOTS"]) / "scene.png", scene)
+    text = outputs()
+    page.close()
+
+    assert "live viewer: True" in text and "Timed out" not in text and "Traceback" not in text, text[:3000]
+    assert problems == []
+    # only JupyterLab and the kernel's gRPC server on this machine; the viewer's own version check (api.github.com)
+    # is refused by the browser under the lab's Content-Security-Policy, before anything leaves the machine
+    outside = [u for u in requests if not u.startswith((base, "http://127.0.0.1:", "data:", "blob:"))]
+    assert [u for u in outside if u not in refused] == [], outside
+    during = [(e, c) for e, c in curves if 0 <= e < 24]
+    print(f"JupyterLab: viewer on screen after {loaded:.0f} s; share of the plots' width the curves reach, by epoch {[(e, round(c, 4)) for e, c in during]}; "
+          f"whole test {time.monotonic() - started:.0f} s")
+    assert len(during) >= 3, f"too few looks while training ran: {curves}"
+    early, late = during[0], during[-1]
+    assert late[0] >= early[0] + 10 and late[1] > 2 * early[1] > 0, f"the curves did not grow while the cell ran: {during}"
+    red = (scene[..., 0] > 0.3) & (scene[..., 1] < 0.2) & (scene[..., 2] < 0.2)
+    print(f"the streamed scene: the Sawyer arm fills {red.mean():.1%} of the viewer")
+    assert red.mean() > 0.01, "the rollout's scene did not draw (no arm in view)"

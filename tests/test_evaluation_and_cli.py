@@ -91,3 +91,20 @@ def test_first_lift_step_by_hand_and_on_bad_input():
     assert first_lift_step(np.full(10, 0.82)) == -1
     with pytest.raises(ValueError, match="1-D"):
         first_lift_step(np.zeros((2, 2)))
+
+
+def test_the_committed_lift_result_has_a_competent_reference_and_its_scripted_ceiling():
+    """Issue 13, item 4: at paper scale the BC reference succeeds in at least 90% of at least 200 episodes (it was 37%
+    with the first scripted controller), and the file records the scripted controller on the same episodes."""
+    import json
+
+    from labcore.paths import RESULTS_DIR
+
+    result = json.loads((RESULTS_DIR / "robosuite-dpo_paper.json").read_text())
+    bc, scripted = result["methods"]["bc"], result["scripted_controller"]
+    assert bc["episodes"] >= 200 and bc["success_rate"] >= 0.9
+    assert scripted["episodes"] == bc["episodes"] and scripted["policy_id"].startswith("scripted/lift-v2/")
+    assert result["pairs"]["success_vs_failure"] >= 500, "enough success-versus-failure pairs for DPO to act on"
+    investigation = json.loads((RESULTS_DIR / "lift_reference.json").read_text())
+    v1 = {r["controller"]: r for r in investigation["controllers"]}["v1"]["bc"]
+    assert v1["400"]["success_rate"] < 0.5 < 0.9 < v1["200"]["success_rate"], "the finding the controller change answers"

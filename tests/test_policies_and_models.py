@@ -124,6 +124,12 @@ def test_lift_controller_phases_by_hand():
     np.testing.assert_allclose(policy.rotation_command(tilted), [-0.1, 0.0, 0.0], atol=1e-9)  # rot_gain 0.5 x (-0.1 rad) / 0.5 rad
     mean, _ = policy.action_distribution(lift_obs(cases["lift"][0], cube, 0.042))
     assert mean[6] == 1.0 and mean[2] == 1.0  # closed, going up to lift_to = 1.0 m
+    # descending and grasping aim 1.5 cm below the cube's centre: just above the grasp zone the command is still 0.25 down
+    mean, _ = policy.action_distribution(lift_obs(cube + [0.0, 0.0, 0.0101], cube, 0.08))
+    assert policy.phase(lift_obs(cube + [0.0, 0.0, 0.0101], cube, 0.08)) == "descend"
+    np.testing.assert_allclose(mean[[2, 6]], [10 * (-0.015 - 0.0101), -1.0])
+    mean, _ = policy.action_distribution(lift_obs(*cases["grasp"][:1], cube, 0.08))
+    np.testing.assert_allclose(mean[[2, 6]], [10 * (-0.015 - 0.003), 1.0])  # closing while still moving down
     with pytest.raises(ValueError, match="noise_std"):
         LiftScripted(-1.0)
 

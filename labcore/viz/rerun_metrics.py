@@ -1,12 +1,20 @@
-"""Training curves as Rerun scalar series on an ``epoch`` timeline, saved as an ``.rrd`` file.
+"""Training curves as Rerun scalar series on an ``epoch`` timeline, saved as an ``.rrd`` file and optionally streamed live.
 
-    logger = RerunMetricsLogger("runs/dpo.rrd", recording_name="dpo")
+    logger = RerunMetricsLogger("runs/dpo.rrd", recording_name="dpo", last_epoch=20, live=live_viewer())
     train_preferences(..., on_epoch=[logger]); logger.close()
     # then: rerun runs/dpo.rrd
 
 Each numeric metric ``name`` becomes the entity ``<prefix>/<name>`` with one
-``rr.Scalars`` value per epoch. The SDK writes to the file as it goes, so a
-viewer opened on the file during training sees the curves grow.
+``rr.Scalars`` value per epoch. The file is written beside its final name and
+moved into place by :meth:`RerunMetricsLogger.close` (an interrupted run leaves
+no half-written recording); a live viewer (``live=``, see
+:func:`labcore.viz.notebook.live_viewer`) receives the same stream after every
+epoch, so its curves grow while the cell runs.
+
+The blueprint gives each kind of metric its own plot (:data:`METRIC_PLOTS`:
+log-probabilities of -50 never share an axis with accuracies in [0, 1]) and,
+when the last epoch is known, fixes the epoch axis to the whole run, so a
+growing curve is seen to grow instead of being stretched across the plot.
 """
 
 from __future__ import annotations
@@ -15,32 +23,75 @@ import math
 import os
 from pathlib import Path
 
+METRIC_PLOTS = {
+    "log-probabilities": ("logp",),
+    "accuracy and success": ("accuracy", "success"),
+    "returns": ("return", "reward"),
+    "loss": ("loss",),
+    "actions": ("action",),
+}
+"""Plot title -> substrings of the metric names it shows; a metric matching none gets a plot of its own."""
+
+
+def metric_plot(name: str) -> str:
+    """The title of the plot that shows metric ``name`` (first match in :data:`METRIC_PLOTS`)."""
+    for title, keys in METRIC_PLOTS.items():
+        if any(key in name for key in keys):
+            return title
+    return name
+
+
+def metrics_blueprint(prefix: str, names: list[str], last_epoch: int | None = None):
+    """One time-series view per plot of :func:`metric_plot`, on the ``epoch`` axis (``0 .. last_epoch`` when given)."""
+    import rerun.blueprint as rrb
+
+    plots: dict[str, list[str]] = {}
+    for name in names:
+        plots.setdefault(metric_plot(name), []).append(f"/{prefix}/{name}")
+    axis = None
+    if last_epoch is not None:
+        axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seq=0),
+                                                     end=rrb.TimeRangeBoundary.absolute(seq=max(int(last_epoch), 1))))
+    return rrb.Blueprint(rrb.Grid(*[rrb.TimeSeriesView(origin="/", contents=contents, name=title, axis_x=axis)
+                                    for title, contents in plots.items()]), collapse_panels=True)
+
 
 class RerunMetricsLogger:
     """A ``(epoch, metrics)`` callback that records every finite numeric metric."""
 
-    def __init__(self, path: str | os.PathLike, recording_name: str = "training", prefix: str = "train", application_id: str = "labcore"):
-        try:
-            import rerun as rr
-        except ImportError as err:  # pragma: no cover - rerun-sdk is pinned in environment.txt
-            raise ImportError("rerun-sdk is not installed; install the lab's pinned stack with `pip install -r environment.txt`.") from err
-        self._rr = rr
+    def __init__(self, path: str | os.PathLike, recording_name: str = "training", prefix: str = "train", application_id: str = "labcore-training",
+                 last_epoch: int | None = None, live=None):
+        """``last_epoch``: the number of the run's last epoch (fixes the plots' epoch axis); ``live``: a viewer to stream to.
+
+        A viewer keeps one blueprint per application id: training curves and robot scenes have their own
+        (``labcore-training`` here, ``labcore-rollouts`` for :func:`labcore.replay.record_rollouts`), so streaming both
+        into one viewer lays each out its own way."""
+        from labcore.viz import rerun_scene as rs
+
+        self._rr = rs._rr()
+        self._rs = rs
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix
-        self.recording = rr.RecordingStream(application_id, recording_id=recording_name)
-        self.recording.save(str(self.path))
+        self.last_epoch = last_epoch
+        self.recording = rs.new_recording(self.path, recording_name, application_id, live=live)
+        self._names: list[str] | None = None
 
     def __call__(self, epoch: int, metrics: dict) -> None:
+        names = [name for name, value in metrics.items()
+                 if name != "epoch" and not isinstance(value, bool) and isinstance(value, (int, float))]
+        if self._names is None:
+            # the first epoch names the metrics: now the plots can be laid out
+            self._names = names
+            self.recording.send_blueprint(metrics_blueprint(self.prefix, names, self.last_epoch))
         self.recording.set_time("epoch", sequence=int(epoch))
-        for name, value in metrics.items():
-            if name == "epoch" or isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                continue
-            self.recording.log(f"{self.prefix}/{name}", self._rr.Scalars(float(value)))
+        for name in names:
+            if math.isfinite(metrics[name]):
+                self.recording.log(f"{self.prefix}/{name}", self._rr.Scalars(float(metrics[name])))
+        self._rs.push_live(self.recording)
 
-    def close(self) -> None:
-        self.recording.flush()
-        self.recording.disconnect()  # finalises the file (writes its footer)
+    def close(self, keep: bool = True) -> None:
+        """Finalise the file (it gets its footer) and move it into place; ``keep=False`` deletes it."""
+        self._rs.close_recording(self.recording, keep=keep)
 
 
 def read_scalar_series(path: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:

@@ -47,24 +47,50 @@ def _rr():
 _PENDING: dict[int, tuple[Path, Path]] = {}
 """Recordings being written: id -> (temporary file, final path)."""
 
+_LIVE: set[int] = set()
+"""Recordings that also stream to a live viewer."""
 
-def new_recording(path: str | os.PathLike | None, recording_name: str, application_id: str = "labcore", blueprint=None):
+
+def new_recording(path: str | os.PathLike | None, recording_name: str, application_id: str = "labcore", blueprint=None, live=None):
     """A ``RecordingStream``; with ``path``, written to a temporary file beside it that
-    :func:`close_recording` renames to ``path`` (an interrupted run leaves no half-written ``.rrd``)."""
+    :func:`close_recording` renames to ``path`` (an interrupted run leaves no half-written ``.rrd``).
+
+    With ``live`` (anything whose ``sink()`` gives a Rerun sink, such as
+    :class:`labcore.viz.notebook.LiveViewer`, whose sink feeds a gRPC server the
+    browser's viewer reads), the same recording has that second sink. One
+    recording, two sinks: what the viewer shows is what the file holds.
+    """
     rr = _rr()
     recording = rr.RecordingStream(application_id, recording_id=recording_name)
+    sinks = []
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.partial")
-        recording.save(str(tmp), default_blueprint=blueprint)
+        sinks.append(rr.FileSink(str(tmp)))
         _PENDING[id(recording)] = (tmp, path)
+    if live is not None:
+        sinks.append(live.sink())
+        _LIVE.add(id(recording))
+    if sinks:
+        rr.set_sinks(*sinks, default_blueprint=blueprint, recording=recording)
     return recording
+
+
+def push_live(recording) -> None:
+    """Send what was logged to ``recording`` so far on to its live viewer now (nothing without one).
+
+    Called after each training epoch or simulation step, so that the viewer's
+    curves and scene grow while the cell runs instead of in Rerun's batches.
+    """
+    if id(recording) in _LIVE:
+        recording.flush()
 
 
 def close_recording(recording, keep: bool = True) -> None:
     """Flush, finalise (the file gets its footer) and move the file into place (``keep=False``: delete it)."""
     recording.flush()
+    _LIVE.discard(id(recording))
     recording.disconnect()
     if id(recording) in _PENDING:
         tmp, path = _PENDING.pop(id(recording))
@@ -75,9 +101,10 @@ def close_recording(recording, keep: bool = True) -> None:
 
 
 @contextlib.contextmanager
-def recording_file(path: str | os.PathLike, recording_name: str, blueprint=None) -> Iterator:
-    """``with recording_file("runs/x.rrd", "x") as rec: ...``: the file appears only if the block succeeds."""
-    recording = new_recording(path, recording_name, blueprint=blueprint)
+def recording_file(path: str | os.PathLike, recording_name: str, blueprint=None, live=None, application_id: str = "labcore") -> Iterator:
+    """``with recording_file("runs/x.rrd", "x") as rec: ...``: the file appears only if the block succeeds
+    (``live``, ``application_id``: see :func:`new_recording`)."""
+    recording = new_recording(path, recording_name, application_id, blueprint=blueprint, live=live)
     try:
         yield recording
     except BaseException:
@@ -140,10 +167,31 @@ def log_trajectory(recording, model, prefix: str, trajectory: BodyTrajectory, tr
         recording.send_columns(f"{prefix}/bodies/{name}", indexes=indexes,
                                columns=rr.Transform3D.columns(translation=trajectory.xpos[:, body], quaternion=quats[:, body]))
     if trace_end_effector:
+        log_end_effector_path(recording, model, prefix, trajectory)
         path = trajectory.xpos[:, end_effector_body(model)]
-        recording.log(f"{prefix}/ee_path", rr.LineStrips3D([path], colors=[[255, 200, 0]], radii=[0.003]), static=True)
         recording.send_columns(f"{prefix}/ee", indexes=indexes,
                                columns=rr.Points3D.columns(positions=path, radii=np.full(len(path), 0.012)).partition([1] * len(path)))
+
+
+def log_pose(recording, model, prefix: str, step: int, time: float, xpos: np.ndarray, xquat: np.ndarray) -> None:
+    """Body world poses of one captured state (``xpos: [nbody, 3]``, ``xquat: [nbody, 4]`` as MuJoCo's ``w, x, y, z``) and
+    the end-effector's point, at ``step`` / ``time``: the scene of :func:`log_trajectory`, one step at a time, for streaming."""
+    rr = _rr()
+    if xpos.shape[0] != model.nbody:
+        raise ValueError(f"the state has {xpos.shape[0]} bodies, the model {model.nbody}: was it captured on another model?")
+    recording.set_time("step", sequence=int(step))
+    recording.set_time("sim_time", duration=float(time))
+    quats = quat_wxyz_to_xyzw(xquat)
+    for body, name in enumerate(body_names(model)):
+        recording.log(f"{prefix}/bodies/{name}", rr.Transform3D(translation=xpos[body], quaternion=quats[body]))
+    recording.log(f"{prefix}/ee", rr.Points3D([xpos[end_effector_body(model)]], radii=[0.012]))
+
+
+def log_end_effector_path(recording, model, prefix: str, trajectory: BodyTrajectory) -> None:
+    """The end-effector's whole path as one static line."""
+    rr = _rr()
+    path = trajectory.xpos[:, end_effector_body(model)]
+    recording.log(f"{prefix}/ee_path", rr.LineStrips3D([path], colors=[[255, 200, 0]], radii=[0.003]), static=True)
 
 
 def log_series(recording, path: str, steps: Sequence[int], values: Sequence[float], times: Sequence[float] | None = None) -> None:
