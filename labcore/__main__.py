@@ -1,4 +1,4 @@
-"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,record,assignments} ...``."""
+"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,sweep,record,assignments} ...``."""
 
 from __future__ import annotations
 
@@ -10,11 +10,16 @@ import sys
 from labcore.atomic import write_json_atomic
 
 
+_ARGV: list[str] | None = None
+"""The arguments ``main`` was called with (``sys.argv[1:]`` from a shell; a test's list in-process)."""
+
+
 def recorded_command(prefix: str = "python -m labcore") -> str:
     """The command line as a result file records it: file paths inside the checkout made relative to it."""
     from labcore.paths import display_path
 
-    return " ".join([prefix] + [display_path(a) if os.path.isabs(a) else a for a in sys.argv[1:]])
+    argv = sys.argv[1:] if _ARGV is None else _ARGV
+    return " ".join([prefix] + [display_path(a) if os.path.isabs(a) else a for a in argv])
 
 
 def collection_kind(policy: str, noises: list[float] | None) -> str:
@@ -126,6 +131,40 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from labcore.paths import display_path
+
+    profile = args.profile or os.environ.get("LAB_PROFILE", "lab")
+    retries = args.retries
+    if args.study == "check":
+        from labcore import sweep_check
+        from labcore.sweep import Sweep, run_sweep
+
+        cells = sweep_check.cells(draws=args.draws)
+        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers)
+        records = Sweep(cells, args.out, args.storage).records()
+        if not report.complete or "total" not in records:
+            return 1
+        result = sweep_check.merge(records)
+        print(f"check study: total {result['total']:.6f} over {len(result['draws'])} draws")
+    elif args.study == "ppl-study":
+        from labcore.policy_label_study import run_study
+
+        result = run_study(profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, cell_dir=Path(args.out),
+                           max_cells=args.max_cells, methods=args.methods, training_seeds=args.training_seeds, storage=args.storage,
+                           ray_address=args.ray, retries=retries)
+        print(f"{result['cells_done']} of {result['cells_planned']} cells done"
+              + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
+                 + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
+    else:  # argparse's choices make this unreachable from the command line
+        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study.")
+    if args.merged:
+        result["command"] = recorded_command()
+        write_json_atomic(args.merged, result)
+        print(f"wrote {display_path(args.merged)}")
+    return 0
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from labcore.envs import check_env_id
     from labcore.replay import record_rollouts
@@ -205,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=150)
-    p.add_argument("--family", choices=["gaussian", "mixture"], default="gaussian",
-                   help="gaussian: levels are noise stds (clipped); mixture: levels are the probability of a uniform action (notebook 04)")
+    p.add_argument("--family", choices=["gaussian", "mixture", "mislocate"], default="gaussian",
+                   help="gaussian: levels are noise stds (clipped); mixture / mislocate: levels are the probability of a uniform action / "
+                        "of the expert misjudging where things are (notebook 04)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
@@ -226,6 +266,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=None, help="ppl-study: run only these methods' cells now")
     p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("sweep", help="run a study's grid of cells here or on a Ray cluster, skipping the cells already done")
+    p.add_argument("study", choices=["ppl-study", "check"],
+                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); check: a seconds-long study to try a cluster")
+    p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
+    p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one)")
+    p.add_argument("--storage", default=None,
+                   help="folder for artefacts (datasets, checkpoints); on a multi-machine cluster one every node can read and write")
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="'auto' or HOST:PORT of a running Ray cluster (default: run here)")
+    p.add_argument("--retries", type=int, default=1, help="attempts after a cell raises or its worker dies")
+    p.add_argument("--workers", type=int, default=None, help="rollout processes inside a cell (default: all cores here, 1 on Ray)")
+    p.add_argument("--merged", default=None, help="also write the merged study record to this file")
+    p.add_argument("--task", nargs="+", default=None, help="ppl-study: only these tasks")
+    p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now")
+    p.add_argument("--methods", nargs="+", default=None, help="ppl-study: run only these methods' cells now")
+    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
+    p.add_argument("--draws", type=int, default=4, help="check: number of draw cells")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("train-bc", help="behaviour cloning from a dataset's successful episodes")
     p.add_argument("--data", required=True)
@@ -260,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global _ARGV
+    _ARGV = None if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     if getattr(args, "profile", "unset") is None:
         from labcore.profiles import current_profile

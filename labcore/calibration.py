@@ -15,7 +15,11 @@ Two families of behaviour policy, each with one level that sets its noise:
 * ``mixture``: the bounded uniform mixture of the PPL study (notebook 04),
   ``level`` being the probability ``eps`` of a uniform random action
   (:class:`labcore.policies.UniformMixtureScriptedPolicy`, squashed-Gaussian std
-  ``MIXTURE_STD``).
+  ``MIXTURE_STD``);
+* ``mislocate``: the same bounded mixture whose distractor is the expert
+  misjudging where the object and goal are (``distractor="mislocate"``),
+  ``level`` being its probability ``eps``: mistakes that do not average out
+  under behaviour cloning.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 
 from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
 
-FAMILIES = ("gaussian", "mixture")
+FAMILIES = ("gaussian", "mixture", "mislocate")
 MIXTURE_STD = 0.1
 """Pre-tanh std of the squashed Gaussian part of the ``mixture`` family."""
 
@@ -37,6 +41,8 @@ def behaviour_spec(family: str, level: float) -> PolicySpec:
         return PolicySpec("scripted", float(level))
     if family == "mixture":
         return PolicySpec("mixture", MIXTURE_STD, epsilon=float(level))
+    if family == "mislocate":
+        return PolicySpec("mixture", MIXTURE_STD, epsilon=float(level), distractor="mislocate")
     raise ValueError(f"family must be one of {FAMILIES}; got {family!r}.")
 
 

@@ -180,14 +180,22 @@ class UniformMixtureScriptedPolicy:
     * ``"uniform"``: a uniform action in ``[-1, 1]^d``;
     * ``"reverse"``: the same squashed Gaussian around the expert's action with
       its hand-motion part (all but the last, gripper, dimension) reversed, a
-      hesitant policy that steps back as often as ``epsilon`` says.
+      hesitant policy that steps back as often as ``epsilon`` says;
+    * ``"mislocate"``: the same squashed Gaussian around the expert's action
+      for an observation whose object and goal positions are moved by
+      ``mislocation_for(task)``: a policy that misjudges where things are. Its bias, like
+      the expert's own gains, is proportional to the distance to the target, so
+      a fitted policy comes to rest about ``epsilon * |MISLOCATION|`` away from
+      where the expert would. Unlike the other two its mistakes do not average
+      out: the mean action is biased, and a policy fitted to the data inherits
+      the bias.
 
     The recorded ``log_prob`` is the exact mixture density of the executed
     action; ``action_mean`` and ``action_std`` record the expert component's
     pre-tanh parameters. ``deterministic`` plays ``tanh`` of that mean.
     """
 
-    DISTRACTORS = ("uniform", "reverse")
+    DISTRACTORS = ("uniform", "reverse", "mislocate")
 
     def __init__(self, task: str, epsilon: float, noise_std: float = 0.1, distractor: str = "uniform"):
         if not (0 <= epsilon <= 1):
@@ -202,19 +210,27 @@ class UniformMixtureScriptedPolicy:
             raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)}.")
         self._expert = ENV_POLICY_MAP[task]()
         self.epsilon, self.noise_std, self.distractor = float(epsilon), float(noise_std), distractor
+        self.mislocation = mislocation_for(task)
         tag = "" if distractor == "uniform" else f"/{distractor}"
         self.policy_id = f"mixture/{task}/eps={self.epsilon:g}/std={self.noise_std:g}{tag}"
 
     def pre_tanh_mean(self, obs: np.ndarray) -> np.ndarray:
         return np.arctanh(np.clip(_expert_mean(self._expert, obs), -SQUASH_LIMIT, SQUASH_LIMIT))
 
-    def log_density(self, action: np.ndarray, mean: np.ndarray) -> float:
-        """Exact ``log p(a | s)`` given the expert component's pre-tanh ``mean``."""
+    def _distractor_mean(self, pre_mean: np.ndarray, obs: np.ndarray | None) -> np.ndarray:
+        if self.distractor == "mislocate":
+            if obs is None:
+                raise ValueError("the 'mislocate' distractor needs the observation to give a density.")
+            return self.pre_tanh_mean(mislocated(obs, self.mislocation))
+        return _reversed_motion(pre_mean)
+
+    def log_density(self, action: np.ndarray, mean: np.ndarray, obs: np.ndarray | None = None) -> float:
+        """Exact ``log p(a | s)`` given the expert component's pre-tanh ``mean`` (and ``obs`` for ``mislocate``)."""
         std = np.full_like(mean, self.noise_std)
         if self.distractor == "uniform":
             return float(uniform_mixture_log_density(action, self.epsilon, mean, std))
-        reverse = _reversed_motion(mean)
-        parts = [np.log(self.epsilon) + squashed_gaussian_log_density(action, reverse, std) if self.epsilon > 0 else -np.inf,
+        other = self._distractor_mean(mean, obs)
+        parts = [np.log(self.epsilon) + squashed_gaussian_log_density(action, other, std) if self.epsilon > 0 else -np.inf,
                  np.log1p(-self.epsilon) + squashed_gaussian_log_density(action, mean, std) if self.epsilon < 1 else -np.inf]
         return float(np.logaddexp(*parts))
 
@@ -227,12 +243,33 @@ class UniformMixtureScriptedPolicy:
         # draw every part every step so the random stream does not depend on which part was chosen
         uniform, gaussian, pick = rng.uniform(-1.0, 1.0, mean.shape), rng.standard_normal(mean.shape), rng.random()
         if pick < self.epsilon:
-            action = uniform if self.distractor == "uniform" else np.tanh(_reversed_motion(mean) + std * gaussian)
+            action = uniform if self.distractor == "uniform" else np.tanh(self._distractor_mean(mean, obs) + std * gaussian)
         else:
             action = np.tanh(mean + std * gaussian)
         # float64 tanh rounds to exactly +-1 only for |u| > 19, far outside any sane mean + noise
         action = np.clip(action, -1 + 1e-12, 1 - 1e-12)
-        return ActionSample(action, action, mean, std, self.log_density(action, mean))
+        return ActionSample(action, action, mean, std, self.log_density(action, mean, obs))
+
+
+MISLOCATION = (0.1, 0.0, 0.0)
+"""The ``mislocate`` distractor's error, in metres, on the first object's and the goal's positions."""
+MISLOCATION_BY_TASK = {"drawer-open-v3": (0.3, 0.0, 0.0), "plate-slide-v3": (0.3, 0.0, 0.0)}
+"""Tasks whose clone shrugs off a 10 cm error. At 10 cm and about 50% data success, drawer opening's BC succeeded on
+every goal and plate sliding's on 96% (the paper profile's homogeneous jobs); at 30 cm the clone rests far enough
+from the target to fail (``assets/results/behaviour_families.json``)."""
+
+
+def mislocation_for(task: str) -> tuple[float, float, float]:
+    """The ``mislocate`` distractor's error for ``task``."""
+    return MISLOCATION_BY_TASK.get(task, MISLOCATION)
+
+
+def mislocated(obs: np.ndarray, error=MISLOCATION) -> np.ndarray:
+    """A copy of a Meta-World observation with the first object (``obs[4:7]``) and the goal (``obs[-3:]``) moved by ``error``."""
+    out = np.array(obs, dtype=np.float64, copy=True)
+    out[4:7] += error
+    out[-3:] += error
+    return out
 
 
 def _reversed_motion(pre_mean: np.ndarray) -> np.ndarray:

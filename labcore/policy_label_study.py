@@ -1,20 +1,28 @@
 """PPL versus CPL the way the papers ran it: bounded behaviour policies, regret labels, CPL-style training (notebook 04).
 
     python -m labcore reproduce ppl-study --profile paper --out assets/results/ppl-study_paper.json
+    python -m labcore sweep ppl-study --profile paper --out assets/results/ppl_study [--ray auto]
 
-The study is a grid of **cells** ``(task, dataset, method, training seed)``.
-Each cell's result is written atomically as its own small JSON file under
-``CELL_DIR`` (committed as soon as it exists); a run skips every cell whose
-file is there with the same protocol, so the paper profile can be completed
-over several sittings and machines, and the study file is a deterministic
-merge of the cell files that names any cell still missing.
+The study is a grid of **cells** ``(task, dataset, method, training seed)``,
+run by :mod:`labcore.sweep` (:func:`sweep_cells`: per (task, dataset) a data
+cell whose episodes and labelled pools are artefacts, per training seed a BC
+cell whose checkpoint every method of that seed starts from, then the method
+cells). Each cell's result is written atomically as its own small JSON file
+under ``CELL_DIR`` (committed as soon as it exists); a run skips every cell
+whose file is there with the same protocol, so the paper profile can be
+completed over several sittings and machines, and the study file is a
+deterministic merge of the cell files that names any cell still missing.
 
 The stages, each a function the notebook calls on its own:
 
-1. :func:`behaviour_specs`: the bounded uniform-mixture behaviour policies
+1. :func:`behaviour_specs`: the bounded mixture behaviour policies
    (:class:`labcore.policies.UniformMixtureScriptedPolicy`) at the ``eps``
    that gives about 50% and 20% success, from the committed calibration files
-   ``assets/results/mixture_calibration_<task>.json``;
+   ``assets/results/<family>_calibration_<task>.json``. The family is the
+   task's entry of ``BEHAVIOUR_FAMILIES``: uniform random mistakes
+   (``mixture``) where they leave label-free BC below the ceiling, otherwise
+   the expert misjudging where things are (``mislocate``), whose mistakes do
+   not average out under maximum likelihood;
 2. :func:`collect_dataset`: homogeneous (the 50% policy) or heterogeneous
    (episodes alternating between the 20% and the 50% policy) episodes, from
    benchmark seeds 1000 and up;
@@ -46,7 +54,8 @@ from labcore.bc import BCConfig, train_bc
 from labcore.calibration import MIXTURE_STD, behaviour_spec
 from labcore.models import save_policy
 from labcore.oracle import restore_check
-from labcore.paths import RESULTS_DIR
+from labcore.paths import RESULTS_DIR, runs_dir
+from labcore.policies import mislocation_for
 from labcore.profiles import PROFILES
 from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
 from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
@@ -61,6 +70,15 @@ METHODS: tuple[str, ...] = ("bc", "cpl", "ppl", "ppl_deterministic", "cpl_bc", "
 CPL+BC, PPL+BC, DPO and the two-stage P-IQL."""
 RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
 """CPL and PPL trained on raw segment-return labels: the contrast that shows why the theory needs regret."""
+BEHAVIOUR_FAMILIES: dict[str, str] = {
+    "bin-picking-v3": "mixture", "door-open-v3": "mixture",
+    "button-press-v3": "mislocate", "drawer-open-v3": "mislocate", "plate-slide-v3": "mislocate", "sweep-into-v3": "mislocate",
+}
+"""Behaviour family of each task (see :mod:`labcore.calibration`). With uniform random mistakes BC recovered the expert
+on button pressing, drawer opening and plate sliding (100% on the homogeneous data), and on sweeping CPL and PPL fell
+below their BC start (the cells kept in ``assets/results/ppl_study/paper-uniform-mixture/``); those four get biased
+mistakes. Door opening's clone stays near the ceiling under every family measured
+(``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data."""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""
@@ -116,19 +134,27 @@ SCALES = {
 }
 
 
+def behaviour_family(task: str) -> str:
+    """The behaviour family of ``task`` (``BEHAVIOUR_FAMILIES``)."""
+    if task not in BEHAVIOUR_FAMILIES:
+        raise ValueError(f"no behaviour family for {task!r}; the study's tasks are {sorted(BEHAVIOUR_FAMILIES)}.")
+    return BEHAVIOUR_FAMILIES[task]
+
+
 def behaviour_levels(task: str) -> dict[str, float]:
-    """The calibrated ``eps`` for 50% and 20% success, from ``assets/results/mixture_calibration_<task>.json``."""
-    path = RESULTS_DIR / f"mixture_calibration_{task}.json"
+    """The calibrated ``eps`` for 50% and 20% success, from ``assets/results/<family>_calibration_<task>.json``."""
+    family = behaviour_family(task)
+    path = RESULTS_DIR / f"{family}_calibration_{task}.json"
     if not path.is_file():
         raise FileNotFoundError(
-            f"no mixture calibration for {task} at {path.relative_to(RESULTS_DIR.parent.parent)}; make it with "
-            f"`python -m labcore calibrate --family mixture --env metaworld/{task} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
-            f"--out assets/results/mixture_calibration_{task}.json`."
+            f"no {family} calibration for {task} at {path.relative_to(RESULTS_DIR.parent.parent)}; make it with "
+            f"`python -m labcore calibrate --family {family} --env metaworld/{task} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
+            f"--out assets/results/{path.name}`."
         )
-    fix = f"make it again with `python -m labcore calibrate --family mixture --env metaworld/{task} ... --out assets/results/{path.name}`"
+    fix = f"make it again with `python -m labcore calibrate --family {family} --env metaworld/{task} ... --out assets/results/{path.name}`"
     record = read_json_object(path, fix)
-    if record.get("family") != "mixture":
-        raise ValueError(f"{path.name} is not a mixture calibration (family {record.get('family')!r}); {fix}.")
+    if record.get("family") != family:
+        raise ValueError(f"{path.name} is not a {family} calibration (family {record.get('family')!r}); {fix}.")
     try:
         return {"0.5": float(record["targets"]["0.5"]), "0.2": float(record["targets"]["0.2"])}
     except (KeyError, TypeError, ValueError):
@@ -137,11 +163,11 @@ def behaviour_levels(task: str) -> dict[str, float]:
 
 def behaviour_specs(task: str, dataset: str) -> list[PolicySpec]:
     """The behaviour policies of ``dataset``: the 50% one, or the 20% and the 50% ones (episodes alternate between them)."""
-    levels = behaviour_levels(task)
+    levels, family = behaviour_levels(task), behaviour_family(task)
     if dataset == "homogeneous":
-        return [behaviour_spec("mixture", levels["0.5"])]
+        return [behaviour_spec(family, levels["0.5"])]
     if dataset == "heterogeneous":
-        return [behaviour_spec("mixture", levels["0.2"]), behaviour_spec("mixture", levels["0.5"])]
+        return [behaviour_spec(family, levels["0.2"]), behaviour_spec(family, levels["0.5"])]
     raise ValueError(f"dataset must be one of {DATASETS}; got {dataset!r}.")
 
 
@@ -235,8 +261,11 @@ def protocol(scale: StudyScale, task: str, dataset: str, method: str) -> dict:
     """What a cell's result depends on (its file is reused only if this matches)."""
     settings = {} if method in ("bc", "piql") else asdict(method_config(method, scale, 0))
     settings.pop("seed", None)
-    return {"version": PROTOCOL_VERSION, "scale": asdict(replace(scale, tasks=(task,), methods=(method,), seeds=0)),
-            "behaviour_levels": behaviour_levels(task), "mixture_std": MIXTURE_STD, "dataset": dataset, "settings": settings}
+    record = {"version": PROTOCOL_VERSION, "scale": asdict(replace(scale, tasks=(task,), methods=(method,), seeds=0)),
+              "behaviour_levels": behaviour_levels(task), "mixture_std": MIXTURE_STD, "dataset": dataset, "settings": settings}
+    if behaviour_family(task) != "mixture":  # added only for the other families, so the uniform-mixture cells keep their hashes
+        record["behaviour_family"] = {"family": behaviour_family(task), "mislocation": list(mislocation_for(task))}
+    return record
 
 
 def protocol_hash(p: dict) -> str:
@@ -272,14 +301,13 @@ def planned_cells(scale: StudyScale, tasks=None) -> list[tuple[str, str, str, in
 
 @dataclass
 class PreparedDataset:
-    """What every cell of one (task, dataset) shares: episodes, tensors, the two pools, statistics, BC per seed."""
+    """What every cell of one (task, dataset) shares: episodes, tensors, the two pools, statistics."""
 
     episodes: list
     data: EpisodeTensors
     regret_pool: object
     return_pool: object
     stats: dict
-    references: dict
 
 
 def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progress: bool) -> PreparedDataset:
@@ -291,67 +319,197 @@ def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progres
     regret_pool, return_pool, stats = label_pool(episodes, scale, 0, workers, progress)
     stats["collect_s"] = collect_s
     stats["restore_check_max_abs_diff"] = restore_check(f"metaworld/{task}")
-    return PreparedDataset(episodes, EpisodeTensors.from_episodes(episodes), regret_pool, return_pool, stats, {})
+    return PreparedDataset(episodes, EpisodeTensors.from_episodes(episodes), regret_pool, return_pool, stats)
 
 
 def run_study(profile: str, tasks=None, workers: int | None = None, progress: bool = True, cell_dir: Path = CELL_DIR,
-              max_cells: int | None = None, scale: StudyScale | None = None, methods=None, training_seeds=None) -> dict:
-    """Run every missing cell of the profile (at most ``max_cells``), then merge all cell files into the study record.
+              max_cells: int | None = None, scale: StudyScale | None = None, methods=None, training_seeds=None,
+              storage: Path | None = None, ray_address: str | None = None, retries: int = 0) -> dict:
+    """Run every missing cell of the profile (at most ``max_cells``) through :mod:`labcore.sweep`, then merge all cell files.
 
     ``methods`` / ``training_seeds`` restrict what runs *now* (e.g. BC on every task first, to see which tasks
-    leave room above BC); the other cells stay planned and are listed as missing in the merged record.
+    leave room above BC); the other cells stay planned and are listed as missing in the merged record. Datasets and
+    BC checkpoints are artefacts under ``storage`` (default ``runs/sweeps/ppl-study/<profile>``), remade when a
+    cell that needs them finds them missing.
     """
+    from labcore.sweep import Sweep, run_sweep
+
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     scale = scale or SCALES[profile]
-    cells = planned_cells(scale, tasks)
-    for task in {c[0] for c in cells}:
-        behaviour_levels(task)  # fail before any work if a calibration is missing
-    todo = [c for c in cells if read_cell(cell_path(profile, *c, cell_dir), protocol_hash(protocol(scale, c[0], c[1], c[2]))) is None]
-    print(f"ppl-study ({profile}): {len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run"
-          + (f" (at most {max_cells} now)" if max_cells is not None else ""), flush=True)
     if methods is not None:
         unknown = set(methods) - set(METHODS) - set(RETURN_CONTRASTS)
         if unknown:
             raise ValueError(f"unknown method(s) {sorted(unknown)}; the study has {METHODS + RETURN_CONTRASTS}.")
-        todo = [c for c in todo if c[2] in methods]
-    if training_seeds is not None:
-        todo = [c for c in todo if c[3] in training_seeds]
+    cells = sweep_cells(profile, scale, tasks)
+    out = Path(cell_dir) / profile
+    storage = Path(storage) if storage is not None else runs_dir("sweeps", "ppl-study", profile)
+    todo, _ = Sweep(cells, out, storage).to_run()
+    chosen = [c for c in todo if c.config.get("method") is not None
+              and (methods is None or c.config["method"] in methods) and (training_seeds is None or c.config["seed"] in training_seeds)]
     if max_cells is not None:
-        todo = todo[:max_cells]
-    prepared: dict[tuple[str, str], PreparedDataset] = {}
-    for task, dataset, method, seed in todo:
-        if (task, dataset) not in prepared:
-            prepared[(task, dataset)] = prepare_dataset(task, dataset, scale, workers, progress)
-        run_cell(profile, task, dataset, method, seed, prepared[(task, dataset)], scale, workers, progress, cell_dir)
+        chosen = chosen[:max_cells]
+    planned = sum(1 for c in cells if c.config.get("method") is not None)
+    print(f"ppl-study ({profile}): {planned} cells, {planned - sum(1 for c in todo if c.config.get('method'))} already done, "
+          f"{len(chosen)} to run now", flush=True)
+    if chosen:
+        run_sweep(with_inputs(cells, chosen), out, storage, ray_address=ray_address, retries=retries, workers=workers, progress=progress,
+                  desc=f"ppl-study {profile}", cell_progress=progress)
     return merge_cells(profile, scale, tasks, cell_dir)
 
 
-def run_cell(profile: str, task: str, dataset: str, method: str, seed: int, prep: PreparedDataset, scale: StudyScale, workers,
-             progress: bool, cell_dir: Path) -> dict:
-    """Train (BC once per seed), evaluate and write one cell's file."""
-    if seed not in prep.references:
-        t0 = time.perf_counter()
-        prep.references[seed] = (train_reference(prep.episodes, scale, seed, progress), time.perf_counter() - t0)
-    reference, bc_s = prep.references[seed]
+def with_inputs(cells: list, chosen: list) -> list:
+    """``chosen`` and every cell they read, directly or not, in the study's order."""
+    by_key = {c.key: c for c in cells}
+    keep, stack = set(), [c.key for c in chosen]
+    while stack:
+        key = stack.pop()
+        if key not in keep:
+            keep.add(key)
+            stack.extend(by_key[key].inputs)
+    return [c for c in cells if c.key in keep]
+
+
+def sweep_cells(profile: str, scale: StudyScale | None = None, tasks=None) -> list:
+    """The study as :class:`labcore.sweep.Cell` s: per (task, dataset) a data cell (episodes and labelled pools), per
+    training seed a BC cell (the checkpoint every method starts from), then one cell per method reading both.
+
+    BC and method cells keep their files and protocol hashes (``cell_path``, ``protocol_hash``), so cells computed
+    before the sweep runner existed count as done.
+    """
+    from labcore.sweep import Cell
+
+    scale = scale or SCALES[profile]
+    scale_json = json.loads(json.dumps(asdict(scale)))
+    cells = []
+    planned = planned_cells(scale, tasks)
+    for task, dataset in dict.fromkeys((t, d) for t, d, _, _ in planned):
+        data_key = f"{task}/{dataset}/data"
+        cells.append(Cell(data_key, "labcore.policy_label_study:data_cell",
+                          {"profile": profile, "task": task, "dataset": dataset, "scale": scale_json, "behaviour_levels": behaviour_levels(task),
+                           "behaviour_family": behaviour_family(task), "mislocation": list(mislocation_for(task)), "mixture_std": MIXTURE_STD,
+                           "version": PROTOCOL_VERSION},
+                          file=f"data/{task}__{dataset}.json", artefacts=True, on_demand=True))
+        for seed in sorted({s for t, d, _, s in planned if (t, d) == (task, dataset)}):
+            bc_key = f"{task}/{dataset}/bc/seed{seed}"
+            for method in [m for t, d, m, s in planned if (t, d, s) == (task, dataset, seed)]:
+                config = {"profile": profile, "task": task, "dataset": dataset, "method": method, "seed": seed, "scale": scale_json}
+                file = cell_path(profile, task, dataset, method, seed, Path(".")).name
+                expected = protocol_hash(protocol(scale, task, dataset, method))
+                if method == "bc":
+                    cells.append(Cell(bc_key, "labcore.policy_label_study:bc_cell", config, (data_key,), file, expected, "protocol_hash",
+                                      artefacts=True))
+                else:
+                    cells.append(Cell(f"{task}/{dataset}/{method}/seed{seed}", "labcore.policy_label_study:method_cell", config,
+                                      (data_key, bc_key), file, expected, "protocol_hash"))
+    return cells
+
+
+def _scale(config: dict) -> StudyScale:
+    return StudyScale(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["scale"].items()})
+
+
+_EPISODE_ARRAYS = ("observations", "actions", "sampled_actions", "action_mean", "action_std", "log_prob", "rewards", "terminations",
+                   "truncations", "success")
+
+
+def save_prepared(prep: PreparedDataset, folder: Path) -> None:
+    """Episodes and both pools as ``.npz`` (every array in its own dtype: a Minari file would store actions as float32,
+    and the recorded densities are of the float64 actions), the rest as JSON."""
+    folder = Path(folder)
+    lengths = np.array([len(ep) for ep in prep.episodes])
+    np.savez(folder / "episodes.npz", lengths=lengths,
+             **{name: np.concatenate([getattr(ep, name) for ep in prep.episodes]) for name in _EPISODE_ARRAYS if name != "observations"},
+             observations=np.concatenate([ep.observations for ep in prep.episodes]))
+    meta = [{"policy_id": ep.policy_id, "episode_id": ep.episode_id, "job": asdict(ep.job)} for ep in prep.episodes]
+    (folder / "episodes.json").write_text(json.dumps(meta))
+    for name, pool in (("regret", prep.regret_pool), ("return", prep.return_pool)):
+        np.savez(folder / f"{name}_pool.npz", episode=pool.episode, start=pool.start, length=pool.length, rewards=pool.rewards, score=pool.score)
+
+
+def load_prepared(folder: Path, stats: dict) -> PreparedDataset:
+    """What :func:`save_prepared` wrote, as a :class:`PreparedDataset` (no BC yet)."""
+    from labcore.envs import EnvSpec
+    from labcore.rollouts import Episode, EpisodeJob
+    from labcore.segment_data import SegmentPool
+
+    folder = Path(folder)
+    arrays = np.load(folder / "episodes.npz")
+    meta = json.loads((folder / "episodes.json").read_text())
+    lengths = arrays["lengths"]
+    cuts, obs_cuts = np.cumsum(lengths)[:-1], np.cumsum(lengths + 1)[:-1]
+    split = {name: np.split(arrays[name], obs_cuts if name == "observations" else cuts) for name in _EPISODE_ARRAYS}
+    episodes = []
+    for i, m in enumerate(meta):
+        job = EpisodeJob(EnvSpec(**m["job"]["env"]), **{k: v for k, v in m["job"].items() if k != "env"})
+        episodes.append(Episode(**{name: split[name][i] for name in _EPISODE_ARRAYS}, policy_id=m["policy_id"], job=job,
+                                episode_id=m["episode_id"]))
+    pools = {}
+    for name in ("regret", "return"):
+        z = np.load(folder / f"{name}_pool.npz")
+        pools[name] = SegmentPool(z["episode"], z["start"], int(z["length"]), z["rewards"], z["score"])
+    return PreparedDataset(episodes, EpisodeTensors.from_episodes(episodes), pools["regret"], pools["return"], stats)
+
+
+def data_cell(config: dict, context) -> dict:
+    """Sweep cell: collect and label one dataset; episodes and pools become the cell's artefacts."""
+    task, dataset = config["task"], config["dataset"]
+    if behaviour_levels(task) != config["behaviour_levels"]:
+        raise ValueError(f"{task}: the calibration file changed after this study was planned; run the sweep again to plan it anew.")
+    prep = prepare_dataset(task, dataset, _scale(config), context.workers, context.progress)
+    save_prepared(prep, context.artefact_dir)
+    return {"task": task, "dataset": dataset, "profile": config["profile"], "data": prep.stats}
+
+
+def _record(config: dict, ev, history, stats: dict, extra: dict, timings: dict) -> dict:
+    scale, task, dataset, method = _scale(config), config["task"], config["dataset"], config["method"]
+    p = protocol(scale, task, dataset, method)
+    return {"task": task, "dataset": dataset, "method": method, "seed": config["seed"], "profile": config["profile"],
+            "protocol_hash": protocol_hash(p), "protocol": p, "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history,
+            "data": stats, **extra, "timings_s": timings}
+
+
+def bc_cell(config: dict, context) -> dict:
+    """Sweep cell: label-free BC on one dataset with one training seed (its checkpoint is the artefact), evaluated."""
+    from labcore.models import save_policy
+
+    (data_key,) = context.inputs
+    prep = load_prepared(context.input_dirs[data_key], context.inputs[data_key]["data"])
+    scale = _scale(config)
     t0 = time.perf_counter()
-    if method == "bc":
-        policy, history, extra = reference, [], {}
-    else:
-        policy, history, extra = train_method(method, reference, prep.episodes, prep.data, prep.regret_pool, prep.return_pool, scale, seed,
-                                              task, workers, progress)
+    policy = train_reference(prep.episodes, scale, config["seed"], context.progress)
+    bc_s = time.perf_counter() - t0
+    save_policy(policy, context.artefact_dir / "policy.pt")
+    t0 = time.perf_counter()
+    ev = evaluate_policy(policy, config["task"], 50, scale.eval_seeds, context.workers, scale.max_episode_steps)
+    record = _record(config, ev, [], prep.stats, {}, {"bc": bc_s, "train": 0.0, "evaluate": time.perf_counter() - t0})
+    _say(config, ev, record["timings_s"])
+    return record
+
+
+def method_cell(config: dict, context) -> dict:
+    """Sweep cell: one method fine-tuned from the BC checkpoint of the same dataset and training seed, evaluated."""
+    from labcore.models import load_policy
+
+    data_key, bc_key = [k for k in context.inputs if k.endswith("/data")][0], [k for k in context.inputs if "/bc/" in k][0]
+    prep = load_prepared(context.input_dirs[data_key], context.inputs[data_key]["data"])
+    reference = load_policy(context.input_dirs[bc_key] / "policy.pt")
+    scale, seed = _scale(config), config["seed"]
+    t0 = time.perf_counter()
+    policy, history, extra = train_method(config["method"], reference, prep.episodes, prep.data, prep.regret_pool, prep.return_pool, scale,
+                                          seed, config["task"], context.workers, context.progress)
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ev = evaluate_policy(policy, task, 50, scale.eval_seeds, workers, scale.max_episode_steps)
-    eval_s = time.perf_counter() - t0
-    record = {"task": task, "dataset": dataset, "method": method, "seed": seed, "profile": profile,
-              "protocol_hash": protocol_hash(protocol(scale, task, dataset, method)), "protocol": protocol(scale, task, dataset, method),
-              "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history, "data": prep.stats, **extra,
-              "timings_s": {"bc": bc_s, "train": train_s, "evaluate": eval_s}}
-    write_json_atomic(cell_path(profile, task, dataset, method, seed, cell_dir), record)
-    print(f"   {task} / {dataset} / {method} / seed {seed}: success {ev.success_rate:.1%} over {ev.episodes} episodes "
-          f"(train {train_s:.0f} s, evaluate {eval_s:.0f} s)", flush=True)
+    ev = evaluate_policy(policy, config["task"], 50, scale.eval_seeds, context.workers, scale.max_episode_steps)
+    timings = {"bc": context.inputs[bc_key]["timings_s"]["bc"], "train": train_s, "evaluate": time.perf_counter() - t0}
+    record = _record(config, ev, history, prep.stats, extra, timings)
+    _say(config, ev, timings)
     return record
+
+
+def _say(config: dict, ev, timings: dict) -> None:
+    print(f"   {config['task']} / {config['dataset']} / {config['method']} / seed {config['seed']}: success {ev.success_rate:.1%} over "
+          f"{ev.episodes} episodes (train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s)", flush=True)
 
 
 def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CELL_DIR) -> dict:

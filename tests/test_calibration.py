@@ -33,6 +33,8 @@ def test_families_build_their_behaviour_policies():
     assert isinstance(gaussian.build("metaworld/door-open-v3"), NoisyScriptedPolicy) and gaussian.noise_std == 0.3
     built = mixture.build("metaworld/door-open-v3")
     assert isinstance(built, UniformMixtureScriptedPolicy) and built.epsilon == 0.4 and built.noise_std == MIXTURE_STD
+    wrong = behaviour_spec("mislocate", 0.2).build("metaworld/door-open-v3")
+    assert isinstance(wrong, UniformMixtureScriptedPolicy) and wrong.distractor == "mislocate" and wrong.epsilon == 0.2
     with pytest.raises(ValueError, match="family"):
         behaviour_spec("sticky", 0.1)
 
@@ -42,4 +44,4 @@ def test_committed_mixture_calibrations_cover_the_ppl_tasks():
 
     for task in PPL_TASKS:
         levels = behaviour_levels(task)
-        assert 0 < levels["0.5"] < levels["0.2"] < 1, f"{task}: the 20% policy needs more uniform actions than the 50% one"
+        assert 0 < levels["0.5"] < levels["0.2"] < 1, f"{task}: the 20% policy needs more mistakes than the 50% one"

@@ -13,6 +13,7 @@ from labcore import objectives as obj
 from labcore.envs import LAB_METAWORLD_TASKS, make_env
 from labcore.models import GaussianMLPConfig, policy_from_config
 from labcore.oracle import SimulatorSnapshot, discounted_sum, expert_rollout, oracle_values, regret_score
+from labcore import policy_label_study as study
 from labcore.piql import PIQLConfig, advantage_weights, expectile_loss, train_piql
 from labcore.policies import (
     UniformMixtureScriptedPolicy, mixture_policy, sample_action, scripted_policy, squashed_gaussian_log_density, uniform_mixture_log_density,
@@ -60,6 +61,42 @@ def test_mixture_policy_records_the_exact_density_of_the_executed_action():
     by_hand = np.logaddexp(math.log(0.3) + squashed_gaussian_log_density(step.executed, back, np.full(4, 0.1)),
                            math.log(0.7) + squashed_gaussian_log_density(step.executed, mean, np.full(4, 0.1)))
     assert step.log_prob == pytest.approx(float(by_hand))
+
+
+def test_the_mislocating_mixture_scores_the_expert_for_moved_objects_exactly():
+    from labcore.policies import MISLOCATION, mislocated
+
+    policy = UniformMixtureScriptedPolicy("sweep-into-v3", 0.35, distractor="mislocate")
+    env = make_env("metaworld/sweep-into-v3", goal=2)
+    obs, _ = env.reset(seed=4)
+    moved = mislocated(obs)
+    assert np.allclose(moved[4:7] - obs[4:7], MISLOCATION) and np.allclose(moved[-3:] - obs[-3:], MISLOCATION)
+    assert np.array_equal(np.delete(moved, [4, 5, 6, 36, 37, 38]), np.delete(obs, [4, 5, 6, 36, 37, 38])), "nothing else moves"
+    rng = np.random.default_rng(2)
+    for _ in range(15):
+        step = sample_action(policy, obs, rng, -np.ones(4), np.ones(4))
+        mean, wrong = policy.pre_tanh_mean(obs), policy.pre_tanh_mean(mislocated(obs))
+        by_hand = np.logaddexp(math.log(0.35) + squashed_gaussian_log_density(step.executed, wrong, np.full(4, 0.1)),
+                               math.log(0.65) + squashed_gaussian_log_density(step.executed, mean, np.full(4, 0.1)))
+        assert step.log_prob == pytest.approx(float(by_hand))
+        obs, *_ = env.step(step.executed.astype(np.float32))
+    with pytest.raises(ValueError, match="observation"):
+        policy.log_density(step.executed, mean)
+
+
+def test_each_task_keeps_one_behaviour_family_and_uniform_cells_keep_their_protocol():
+    from labcore.calibration import FAMILIES
+
+    assert set(study.BEHAVIOUR_FAMILIES) == set(study.PPL_TASKS) and set(study.BEHAVIOUR_FAMILIES.values()) <= set(FAMILIES)
+    scale = study.SCALES["paper"]
+    uniform = study.protocol(scale, "bin-picking-v3", "homogeneous", "cpl")
+    assert "behaviour_family" not in uniform, "cells made before the second family existed keep their hashes"
+    moved = study.protocol(scale, "sweep-into-v3", "homogeneous", "cpl")
+    assert moved["behaviour_family"]["family"] == "mislocate"
+    spec = study.behaviour_specs("sweep-into-v3", "heterogeneous")
+    assert [s.distractor for s in spec] == ["mislocate", "mislocate"] and spec[0].epsilon > spec[1].epsilon
+    with pytest.raises(ValueError, match="behaviour family"):
+        study.behaviour_family("reach-v3")
 
 
 def test_truncated_density_integrates_to_one_and_matches_scipy():
@@ -236,21 +273,31 @@ def test_piql_runs_and_counts_its_networks(small_study_data):
 def test_study_cells_are_resumable_and_damaged_files_recomputed(tmp_path, monkeypatch):
     from labcore import policy_label_study as study
 
-    ran = []
-    real = study.run_cell
-    monkeypatch.setattr(study, "run_cell", lambda *a, **k: (ran.append(a[1:5]), real(*a, **k))[1])
+    ran, datasets = [], []
+    for name in ("bc_cell", "method_cell"):
+        real = getattr(study, name)
+        monkeypatch.setattr(study, name, lambda c, ctx, real=real: (ran.append((c["task"], c["dataset"], c["method"], c["seed"])), real(c, ctx))[1])
+    real_data = study.data_cell
+    monkeypatch.setattr(study, "data_cell", lambda c, ctx: (datasets.append(c["dataset"]), real_data(c, ctx))[1])
     scale = study.SCALES["smoke"]
     planned = study.planned_cells(scale)
-    first = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale)
+    store = tmp_path / "store"
+    first = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
     assert first["cells_done"] == len(planned) == len(ran) == 8 and first["missing_cells"] == []
-    again = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale)
-    assert len(ran) == 8 and again == first  # nothing recomputed, the same merge
+    assert sorted(datasets) == ["heterogeneous", "homogeneous"], "each dataset is made once for all of its cells"
+    again = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
+    assert len(ran) == 8 and len(datasets) == 2 and again == first  # nothing recomputed, the same merge
     damaged = study.cell_path("smoke", "bin-picking-v3", "homogeneous", "cpl", 0, tmp_path)
+    original = json.loads(damaged.read_text())
     damaged.write_text(damaged.read_text()[:40])
     merged = study.merge_cells("smoke", scale, cell_dir=tmp_path)
     assert merged["missing_cells"] == ["bin-picking-v3/homogeneous/cpl/seed0"]
-    repaired = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale)
+    repaired = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
     assert ran[-1] == ("bin-picking-v3", "homogeneous", "cpl", 0) and len(ran) == 9 and repaired["missing_cells"] == []
+    assert len(datasets) == 2, "the dataset and the BC checkpoint are read back from storage, not remade"
+    def untimed(record):
+        return {k: v for k, v in record.items() if k not in ("timings_s", "sweep")}
+    assert untimed(json.loads(damaged.read_text())) == untimed(original), "the recomputed cell equals the one it replaces, timings aside"
     assert json.loads(damaged.read_text())["method"] == "cpl"
     cell = json.loads(damaged.read_text())
     assert cell["data"]["restore_check_max_abs_diff"] == 0.0 and cell["timings_s"]["train"] > 0

@@ -1,0 +1,369 @@
+"""Studies as grids of cells, run in this process or on a Ray cluster, resumable cell by cell.
+
+    python -m labcore sweep STUDY --profile P --out DIR [--ray ADDRESS] [--retries N] [--storage DIR]
+
+A study is a list of :class:`Cell` s: a pure function of a JSON config (which
+holds every seed) and of the results of the cells it names as ``inputs``.
+Each finished cell's result is written atomically as its own JSON file under
+the run folder (``--out``); large artefacts a cell makes for the cells after it
+(datasets, checkpoints) go to a folder of their own under ``--storage``. A
+re-run skips every cell whose file holds the expected hash (of its function,
+config and inputs' hashes) and says how many it skipped; a damaged file (a
+truncated JSON) counts as missing and the cell is recomputed.
+
+Ray does the scheduling on a cluster; what it does not do, and this module
+does, is decide which cells of a grid are already done, retry a cell that
+raised (``--retries``) while the others go on, write each result exactly once
+from the driver (so a killed driver leaves no partial file), and hand a study
+its merge. Without ``--ray`` nothing of Ray is imported: cells run one after
+the other in this process. With ``--ray auto`` or ``--ray HOST:PORT`` the cells
+go to that cluster as tasks of one CPU each; a worker that dies is retried by
+Ray, a cell that raises is resubmitted by the driver.
+
+Artefacts travel as files: on one machine (in-process, or a local cluster) the
+storage folder is local; on a cluster of several machines ``--storage`` must
+name a folder every node can read and write (a network file system). Ray's
+object store is not used for them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import os
+import shutil
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from labcore.atomic import write_json_atomic
+
+RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
+"""Set before Ray is imported: no usage statistics sent, no auth token written under ``~/.ray`` that a later local cluster would trip on."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One unit of a study: ``function(config, context) -> dict`` with its inputs."""
+
+    key: str
+    """Unique name in the study, e.g. ``bin-picking-v3/homogeneous/cpl/seed0``."""
+    function: str
+    """``module:function``, imported by name where the cell runs (a Ray worker included)."""
+    config: dict
+    """JSON-serialisable arguments, seeds included: the cell is a pure function of this and its inputs."""
+    inputs: tuple[str, ...] = ()
+    """Keys of the cells whose results (and artefacts) this one reads; they come earlier in the study's list."""
+    file: str | None = None
+    """Result file relative to the run folder (default ``cells/<key>.json``, ``/`` replaced by ``__``)."""
+    cell_hash: str | None = None
+    """The hash a finished file must carry; by default :func:`content_hash` of function, config and inputs' hashes."""
+    hash_field: str = "cell_hash"
+    """Field of the result file that holds the hash (a study may keep its own name for it)."""
+    artefacts: bool = False
+    """Whether the cell writes artefacts (its ``context.artefact_dir``) that later cells read."""
+    on_demand: bool = False
+    """Computed only when a cell that reads it has to run (its result is not part of the study's merge, e.g. a dataset)."""
+
+    @property
+    def result_file(self) -> str:
+        return self.file or f"cells/{safe_name(self.key)}.json"
+
+
+def safe_name(key: str) -> str:
+    return key.replace("/", "__")
+
+
+def content_hash(function: str, config: dict, input_hashes: list[str]) -> str:
+    """sha256 (16 hex digits) of the cell's function, its config and its inputs' hashes, in a canonical JSON form."""
+    text = json.dumps({"function": function, "config": config, "inputs": input_hashes}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def resolve_hashes(cells: list[Cell]) -> dict[str, str]:
+    """Every cell's expected hash, checking that keys are unique and inputs come first."""
+    hashes: dict[str, str] = {}
+    for cell in cells:
+        if cell.key in hashes:
+            raise ValueError(f"two cells share the key {cell.key!r}.")
+        missing = [k for k in cell.inputs if k not in hashes]
+        if missing:
+            raise ValueError(f"cell {cell.key!r} reads {missing}, which are not earlier in the study.")
+        hashes[cell.key] = cell.cell_hash or content_hash(cell.function, cell.config, [hashes[k] for k in cell.inputs])
+    return hashes
+
+
+@dataclass
+class CellContext:
+    """What a running cell is given besides its config."""
+
+    inputs: dict[str, dict]
+    """Input key -> its result record."""
+    input_dirs: dict[str, Path]
+    """Input key -> its artefact folder."""
+    artefact_dir: Path | None
+    """Where this cell writes its artefacts (an empty temporary folder, renamed into place when the cell succeeds)."""
+    workers: int | None = None
+    """Worker processes the cell may use for rollouts (not part of its hash: results do not depend on it)."""
+    progress: bool = False
+
+
+def load_function(path: str) -> Callable:
+    module, _, name = path.partition(":")
+    if not module or not name:
+        raise ValueError(f"a cell function is 'module:function'; got {path!r}.")
+    return getattr(importlib.import_module(module), name)
+
+
+def execute_cell(function: str, config: dict, inputs: dict[str, dict], input_dirs: dict[str, str], artefact_dir: str | None,
+                 workers: int | None, progress: bool) -> dict:
+    """Run one cell (in this process or as a Ray task): artefacts go to a fresh temporary folder renamed on success."""
+    tmp = None
+    if artefact_dir is not None:
+        tmp = Path(f"{artefact_dir}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)  # what a killed earlier attempt left
+        tmp.mkdir(parents=True)
+    context = CellContext(inputs, {k: Path(v) for k, v in input_dirs.items()}, tmp, workers, progress)
+    try:
+        result = load_function(function)(config, context)
+    except BaseException:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not isinstance(result, dict):
+        raise TypeError(f"cell function {function} returned {type(result).__name__}, not a dict.")
+    if tmp is not None:
+        final = Path(artefact_dir)
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    return result
+
+
+def read_record(path: Path, expected_hash: str, hash_field: str) -> dict | None:
+    """A finished result with the expected hash, or ``None`` (missing, damaged or stale files are recomputed)."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return record if isinstance(record, dict) and record.get(hash_field) == expected_hash else None
+
+
+@dataclass
+class SweepReport:
+    """What one run of a sweep did."""
+
+    cells: int
+    skipped: list[str] = field(default_factory=list)
+    """Finished in an earlier run (file present and current)."""
+    ran: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    """Key -> traceback of its last attempt."""
+    not_run: list[str] = field(default_factory=list)
+    """Cells not attempted because an input failed."""
+    attempts: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def complete(self) -> bool:
+        return not self.failed and not self.not_run
+
+
+class Sweep:
+    """Where a study's results and artefacts live, and which of its cells are done."""
+
+    def __init__(self, cells: list[Cell], out: str | os.PathLike, storage: str | os.PathLike | None = None):
+        self.cells = list(cells)
+        self.by_key = {c.key: c for c in self.cells}
+        self.hashes = resolve_hashes(self.cells)
+        self.out = Path(out)
+        self.storage = Path(storage) if storage is not None else self.out / "artefacts"
+
+    def path(self, cell: Cell) -> Path:
+        return self.out / cell.result_file
+
+    def artefact_dir(self, cell: Cell) -> Path | None:
+        return self.storage / f"{safe_name(cell.key)}-{self.hashes[cell.key]}" if cell.artefacts else None
+
+    def record(self, key: str) -> dict | None:
+        cell = self.by_key[key]
+        return read_record(self.path(cell), self.hashes[key], cell.hash_field)
+
+    def records(self) -> dict[str, dict]:
+        """Every finished cell's record (key -> record); unfinished cells are absent."""
+        out = {}
+        for cell in self.cells:
+            record = self.record(cell.key)
+            if record is not None:
+                out[cell.key] = record
+        return out
+
+    def to_run(self) -> tuple[list[Cell], list[str]]:
+        """``(cells to compute, keys skipped)``: the unfinished cells, plus any finished cell whose artefacts a cell
+        to compute needs but which are not in storage (a fresh machine has the committed results, not the datasets).
+        An ``on_demand`` cell runs only when a cell to compute reads it."""
+        done = {c.key for c in self.cells if self.record(c.key) is not None}
+        needed = {c.key for c in self.cells if c.key not in done and not c.on_demand}
+        changed = True
+        while changed:
+            changed = False
+            for cell in self.cells:
+                if cell.key in needed:
+                    for key in cell.inputs:
+                        source = self.by_key[key]
+                        missing = key not in done or (source.artefacts and not self.artefact_dir(source).is_dir())
+                        if key not in needed and missing:
+                            needed.add(key)
+                            changed = True
+        return [c for c in self.cells if c.key in needed], [c.key for c in self.cells if c.key not in needed]
+
+    def finish(self, cell: Cell, result: dict, seconds: float, attempts: int) -> dict:
+        record = dict(result)
+        record[cell.hash_field] = self.hashes[cell.key]
+        record["sweep"] = {"key": cell.key, "inputs": {k: self.hashes[k] for k in cell.inputs}, "seconds": seconds, "attempts": attempts}
+        write_json_atomic(self.path(cell), record)
+        return record
+
+    def call_args(self, cell: Cell, workers: int | None, progress: bool) -> tuple:
+        inputs = {k: self.record(k) for k in cell.inputs}
+        if any(v is None for v in inputs.values()):
+            raise RuntimeError(f"cell {cell.key}: an input has no result yet.")
+        dirs = {k: str(self.artefact_dir(self.by_key[k])) for k in cell.inputs if self.by_key[k].artefacts}
+        artefacts = self.artefact_dir(cell)
+        return cell.function, cell.config, inputs, dirs, None if artefacts is None else str(artefacts), workers, progress
+
+
+def _bar(total: int, desc: str, progress: bool):
+    from labcore.progress import tqdm
+
+    return tqdm(total=total, desc=desc, unit="cell", disable=not progress)
+
+
+def run_sweep(cells: list[Cell], out, storage=None, ray_address: str | None = None, retries: int = 1, workers: int | None = None,
+              progress: bool = True, desc: str = "sweep", cell_progress: bool = False) -> SweepReport:
+    """Compute every unfinished cell (in this process, or on the Ray cluster at ``ray_address``) and return what happened.
+
+    A cell that raises is tried again up to ``retries`` more times; the cells that do not need it go on, the ones
+    that do are reported as not run. Results are written by this process only, one file per cell, atomically.
+    """
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0; got {retries}.")
+    sweep = Sweep(cells, out, storage)
+    todo, skipped = sweep.to_run()
+    report = SweepReport(cells=len(sweep.cells), skipped=skipped)
+    where = "in this process" if ray_address is None else f"on the Ray cluster at {ray_address}"
+    print(f"{desc}: {len(sweep.cells)} cells, {len(skipped)} already done (skipped), {len(todo)} to run {where}", flush=True)
+    clock = time.perf_counter()
+    if todo:
+        runner = _run_in_process if ray_address is None else _run_on_ray
+        runner(sweep, todo, report, ray_address, retries, workers, progress, desc, cell_progress)
+    report.seconds = time.perf_counter() - clock
+    for key, tb in report.failed.items():
+        print(f"{desc}: cell {key} failed after {report.attempts.get(key, 0)} attempt(s):\n{tb}", file=sys.stderr, flush=True)
+    if report.not_run:
+        print(f"{desc}: {len(report.not_run)} cell(s) not run because an input failed: {', '.join(report.not_run)}", file=sys.stderr, flush=True)
+    print(f"{desc}: ran {len(report.ran)}, skipped {len(report.skipped)}, failed {len(report.failed)}, not run {len(report.not_run)} "
+          f"({report.seconds:.0f} s)", flush=True)
+    return report
+
+
+def _blocked(cell: Cell, report: SweepReport) -> bool:
+    return any(k in report.failed or k in report.not_run for k in cell.inputs)
+
+
+def _run_in_process(sweep: Sweep, todo: list[Cell], report: SweepReport, _address, retries: int, workers, progress: bool, desc: str,
+                    cell_progress: bool) -> None:
+    bar = _bar(len(todo), desc, progress)
+    try:
+        for cell in todo:
+            if _blocked(cell, report):
+                report.not_run.append(cell.key)
+                bar.update(1)
+                continue
+            for attempt in range(1, retries + 2):
+                report.attempts[cell.key] = attempt
+                bar.set_postfix_str(f"running {cell.key}, failed {len(report.failed)}")
+                start = time.perf_counter()
+                try:
+                    result = execute_cell(*sweep.call_args(cell, workers, cell_progress))
+                except Exception:  # noqa: BLE001 - reported with its traceback; an interrupt still stops the sweep
+                    report.failed[cell.key] = traceback.format_exc()
+                    continue
+                report.failed.pop(cell.key, None)
+                sweep.finish(cell, result, time.perf_counter() - start, attempt)
+                report.ran.append(cell.key)
+                break
+            bar.update(1)
+    finally:
+        bar.close()
+
+
+def ray_module():
+    """Ray, imported with the lab's settings (no usage statistics, no auth token)."""
+    for key, value in RAY_ENV.items():
+        os.environ.setdefault(key, value)
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("`--ray` needs Ray: install it with `pip install ray==2.60.0` (pinned in environment.txt).") from None
+    return ray
+
+
+def _run_on_ray(sweep: Sweep, todo: list[Cell], report: SweepReport, address: str, retries: int, workers, progress: bool, desc: str,
+                cell_progress: bool) -> None:
+    ray = ray_module()
+    started_here = not ray.is_initialized()
+    if started_here:
+        context = ray.init(address=address, log_to_driver=False, configure_logging=False)
+        dashboard = getattr(context, "dashboard_url", None)
+        print(f"{desc}: connected to Ray at {context.address_info.get('gcs_address', address)}"
+              + (f"; dashboard at http://{dashboard}" if dashboard else "; no dashboard on this cluster"), flush=True)
+    # max_retries: Ray reruns a task whose worker died; exceptions come back to the driver, which resubmits.
+    remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(execute_cell)
+    workers = 1 if workers is None else workers  # one CPU per task: a cell's own rollouts stay in its worker
+    pending = list(todo)
+    available = set(report.skipped)  # inputs whose results and artefacts are in place before this run
+    running: dict = {}
+    bar = _bar(len(todo), desc, progress)
+    try:
+        while pending or running:
+            for cell in list(pending):
+                if _blocked(cell, report):
+                    pending.remove(cell)
+                    report.not_run.append(cell.key)
+                    bar.update(1)
+                elif all(k in available or k in report.ran for k in cell.inputs):
+                    pending.remove(cell)
+                    report.attempts[cell.key] = report.attempts.get(cell.key, 0) + 1
+                    running[remote.remote(*sweep.call_args(cell, workers, cell_progress))] = (cell, time.perf_counter())
+            bar.set_postfix_str(f"running {len(running)}, failed {len(report.failed)}")
+            if not running:
+                continue
+            ready, _ = ray.wait(list(running), num_returns=1)
+            ref = ready[0]
+            cell, start = running.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception:  # noqa: BLE001 - a RayTaskError (the cell raised) or a crashed worker after Ray's own retries
+                report.failed[cell.key] = traceback.format_exc()
+                if report.attempts[cell.key] <= retries:
+                    pending.insert(0, cell)
+                    report.failed.pop(cell.key)
+                    continue
+                bar.update(1)
+                continue
+            sweep.finish(cell, result, time.perf_counter() - start, report.attempts[cell.key])
+            report.ran.append(cell.key)
+            bar.update(1)
+    except BaseException:
+        for ref in running:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        bar.close()
+        if started_here:
+            ray.shutdown()
+

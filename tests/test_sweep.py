@@ -1,0 +1,216 @@
+"""The sweep runner: hashes, resuming, retries, artefacts, and the same results in this process and on a real Ray cluster."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from labcore import sweep_check
+from labcore.sweep import Cell, Sweep, content_hash, resolve_hashes, run_sweep
+
+sys.path.insert(0, str(Path(__file__).parent))
+from local_ray import LocalRayCluster  # noqa: E402
+
+
+def attempts(note_dir: Path) -> dict[int, int]:
+    counts: dict[int, int] = {}
+    for note in Path(note_dir).glob("*.attempt"):
+        seed = int(note.name.split("-")[0])
+        counts[seed] = counts.get(seed, 0) + 1
+    return counts
+
+
+def test_a_cell_hash_covers_function_config_and_inputs():
+    base = content_hash("m:f", {"seed": 1}, [])
+    assert base != content_hash("m:f", {"seed": 2}, []) and base != content_hash("m:g", {"seed": 1}, [])
+    assert content_hash("m:f", {"a": 1, "b": 2}, []) == content_hash("m:f", {"b": 2, "a": 1}, []), "key order does not matter"
+    one, two = sweep_check.cells(draws=2, n=10), sweep_check.cells(draws=2, n=11)
+    assert resolve_hashes(one)["total"] != resolve_hashes(two)["total"], "a changed input changes every cell that reads it"
+    with pytest.raises(ValueError, match="not earlier"):
+        resolve_hashes([Cell("b", "m:f", {}, inputs=("a",)), Cell("a", "m:f", {})])
+    with pytest.raises(ValueError, match="share the key"):
+        resolve_hashes([Cell("a", "m:f", {}), Cell("a", "m:f", {"x": 1})])
+
+
+def test_a_rerun_skips_finished_cells_and_recomputes_a_truncated_one(tmp_path):
+    notes = tmp_path / "notes"
+    cells = sweep_check.cells(draws=3, n=50, note_dir=str(notes))
+    first = run_sweep(cells, tmp_path / "run", progress=False)
+    assert first.complete and len(first.ran) == 4 and attempts(notes) == {0: 1, 1: 1, 2: 1}
+    again = run_sweep(cells, tmp_path / "run", progress=False)
+    assert again.ran == [] and len(again.skipped) == 4
+    sweep = Sweep(cells, tmp_path / "run")
+    damaged = sweep.path(sweep.by_key["draws/1"])
+    damaged.write_text(damaged.read_text()[:25])
+    repaired = run_sweep(cells, tmp_path / "run", progress=False)
+    assert repaired.ran == ["draws/1"] and attempts(notes) == {0: 1, 1: 2, 2: 1}, "only the damaged cell is recomputed"
+    assert sweep_check.merge(Sweep(cells, tmp_path / "run").records()) == sweep_check.merge(sweep.records())
+
+
+def test_a_failing_cell_is_retried_and_the_others_go_on(tmp_path):
+    cells = sweep_check.cells(draws=2, n=20, note_dir=str(tmp_path / "notes"), fail_attempts=1)
+    report = run_sweep(cells, tmp_path / "ok", retries=1, progress=False)
+    assert report.complete and report.attempts["draws/0"] == 2 and report.attempts["total"] == 1
+    cells = sweep_check.cells(draws=2, n=20, note_dir=str(tmp_path / "notes2"), fail_attempts=5)
+    report = run_sweep(cells, tmp_path / "bad", retries=2, progress=False)
+    assert sorted(report.failed) == ["draws/0", "draws/1"] and report.not_run == ["total"]
+    assert "fails on purpose" in report.failed["draws/0"] and report.attempts["draws/0"] == 3
+    assert not (tmp_path / "bad" / "cells" / "total.json").exists()
+    with pytest.raises(ValueError, match="missing"):
+        sweep_check.merge(Sweep(cells, tmp_path / "bad").records())
+    assert not list((tmp_path / "bad").rglob("*.tmp")), "a failed cell leaves no temporary artefacts"
+
+
+def test_missing_artefacts_are_remade_when_a_cell_needs_them(tmp_path):
+    notes = tmp_path / "notes"
+    cells = sweep_check.cells(draws=2, n=30, note_dir=str(notes))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    for folder in (tmp_path / "store").iterdir():  # a fresh machine: the results were committed, the artefacts were not
+        for f in folder.iterdir():
+            f.unlink()
+        folder.rmdir()
+    assert run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False).ran == [], "nothing pending needs them"
+    (tmp_path / "run" / "cells" / "total.json").unlink()
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    assert report.ran == ["draws/0", "draws/1", "total"] and attempts(notes) == {0: 2, 1: 2}
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    pytest.importorskip("ray")
+    cluster = LocalRayCluster()
+    try:
+        yield cluster
+    finally:
+        left = cluster.stop()
+        assert left == [], f"Ray processes left running: {left}"
+
+
+def test_the_local_cluster_runs_on_loopback_addresses_only(ray_cluster):
+    from labcore.sweep import ray_module
+
+    ray = ray_module()
+    ray.init(address=ray_cluster.address, log_to_driver=False, configure_logging=False)
+    try:
+        addresses = sorted(n["NodeManagerAddress"] for n in ray.nodes() if n["Alive"])
+    finally:
+        ray.shutdown()
+    assert addresses == ["127.0.0.2", "127.0.0.3"]
+
+
+def test_a_sweep_on_ray_gives_the_same_results_as_in_process(ray_cluster, tmp_path):
+    cells = sweep_check.cells(draws=4, n=500)
+    here = run_sweep(cells, tmp_path / "here", progress=False)
+    there = run_sweep(cells, tmp_path / "there", ray_address=ray_cluster.address, progress=False)
+    assert here.complete and there.complete
+    assert sweep_check.merge(Sweep(cells, tmp_path / "here").records()) == sweep_check.merge(Sweep(cells, tmp_path / "there").records())
+
+
+def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
+    from labcore import policy_label_study as study
+
+    scale = study.SCALES["smoke"]
+    kwargs = dict(progress=False, scale=scale, methods=("bc",))  # data and BC cells: the artefacts travel between nodes
+    here = study.run_study("smoke", workers=1, cell_dir=tmp_path / "here", storage=tmp_path / "here-store", **kwargs)
+    there = study.run_study("smoke", cell_dir=tmp_path / "there", storage=tmp_path / "there-store", ray_address=ray_cluster.address, **kwargs)
+
+    def untimed(merged):
+        for task in merged["tasks"].values():
+            for cell in task.values():
+                cell["data"] = {k: v for k, v in cell["data"].items() if not k.endswith("_s")}
+                for entry in cell["methods"].values():
+                    for r in entry["per_seed"]:
+                        r.pop("timings_s")
+        return merged
+    assert here["cells_done"] == there["cells_done"] == 2
+    assert untimed(here) == untimed(there), "bit for bit the same cells, in this process and on two Ray nodes"
+
+
+DRIVER = textwrap.dedent("""
+    import sys
+    from labcore import sweep_check
+    from labcore.sweep import run_sweep
+    out, notes, address, sleep_s = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    report = run_sweep(sweep_check.cells(draws=4, n=100, sleep_s=sleep_s, note_dir=notes), out, ray_address=address, retries=1,
+                       progress=False)
+    sys.exit(0 if report.complete else 1)
+""")
+
+
+def _driver(tmp_path: Path, address: str, sleep_s: float) -> subprocess.Popen:
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="disabled")
+    return subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path / "run"), str(tmp_path / "notes"), address, str(sleep_s)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+def test_a_killed_worker_is_retried_and_no_finished_cell_is_lost(ray_cluster, tmp_path):
+    driver = _driver(tmp_path, ray_cluster.address, 4.0)
+    notes = tmp_path / "notes"
+    _wait_for(lambda: list(notes.glob("0-0-*.attempt")) if notes.exists() else False, 90, "draw 0 to start")
+    victim = int(next(notes.glob("0-0-*.attempt")).read_text())
+    os.kill(victim, signal.SIGKILL)
+    output, _ = driver.communicate(timeout=180)
+    assert driver.returncode == 0, output
+    counts = attempts(notes)
+    assert counts[0] == 2 and all(counts[k] == 1 for k in (1, 2, 3)), f"only the killed cell ran again: {counts}"
+    cells = sweep_check.cells(draws=4, n=100, sleep_s=4.0, note_dir=str(notes))
+    records = Sweep(cells, tmp_path / "run").records()
+    assert len(records) == 5 and records["draws/0"]["sweep"]["attempts"] == 1, "Ray's own retry is inside one attempt of the driver"
+    assert sweep_check.merge(records) == sweep_check.merge(_fresh(tmp_path)), "the same numbers as an undisturbed run"
+
+
+def _fresh(tmp_path: Path) -> dict:
+    cells = sweep_check.cells(draws=4, n=100)
+    run_sweep(cells, tmp_path / "fresh", progress=False)
+    return Sweep(cells, tmp_path / "fresh").records()
+
+
+def test_a_killed_driver_leaves_no_partial_file_and_a_rerun_computes_only_what_is_missing(ray_cluster, tmp_path):
+    driver = _driver(tmp_path, ray_cluster.address, 3.0)
+    cells_dir = tmp_path / "run" / "cells"
+    _wait_for(lambda: cells_dir.exists() and len(list(cells_dir.glob("draws__*.json"))) >= 2, 120, "two finished cells")
+    driver.kill()
+    driver.wait(timeout=30)
+    finished = sorted(p.name for p in cells_dir.glob("*.json"))
+    assert not list(cells_dir.glob(".*.tmp")), "no half-written result file"
+    # the dead driver's running tasks are ended by Ray; wait until none is left computing before the rerun
+    _wait_for(lambda: not any("execute_cell" in c for c in ray_cluster.own_processes().values()), 60, "the dead driver's tasks to end")
+    before = attempts(tmp_path / "notes")
+    notes = tmp_path / "notes"
+    report = run_sweep(sweep_check.cells(draws=4, n=100, sleep_s=3.0, note_dir=str(notes)), tmp_path / "run", progress=False)
+    assert report.complete and len(report.skipped) == len(finished)
+    after = attempts(notes)
+    done_seeds = [int(name.split("__")[1].split(".")[0]) for name in finished if name.startswith("draws__")]
+    assert all(after[s] == before[s] for s in done_seeds), "finished cells are not recomputed"
+    assert sorted(report.ran) == sorted([f"draws/{s}" for s in range(4) if s not in done_seeds] + ["total"])
+
+
+def test_the_sweep_command_runs_resumes_and_writes_the_merge(tmp_path, capsys):
+    from labcore.__main__ import main
+
+    args = ["sweep", "check", "--out", str(tmp_path / "run"), "--draws", "3", "--merged", str(tmp_path / "check.json")]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "3 draws" in first and "4 to run in this process" in first
+    assert main(args) == 0
+    assert "4 already done (skipped), 0 to run" in capsys.readouterr().out
+    merged = json.loads((tmp_path / "check.json").read_text())
+    assert len(merged["draws"]) == 3 and merged["command"].startswith("python -m labcore sweep check")
+    cells = sweep_check.cells(draws=3)
+    assert merged["total"] == sweep_check.merge(Sweep(cells, tmp_path / "run").records())["total"]
