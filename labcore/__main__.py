@@ -156,8 +156,29 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{result['cells_done']} of {result['cells_planned']} cells done"
               + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
                  + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
+    elif args.study in ("metaworld-dpo", "robosuite-dpo"):
+        from labcore import dpo_sweep
+        from labcore.sweep import Sweep, run_sweep
+
+        if args.study == "robosuite-dpo":
+            if args.task and args.task != ["Lift"]:
+                raise ValueError("robosuite-dpo runs on Lift only; leave out --task.")
+            env_ids = ["robosuite/Lift"]
+        else:
+            if not args.task:
+                raise ValueError("metaworld-dpo needs --task, e.g. --task bin-picking-v3 (several tasks make one grid).")
+            env_ids = [t if t.startswith("metaworld/") else f"metaworld/{t}" for t in args.task]
+        cells = [c for env_id in env_ids for c in dpo_sweep.cells(args.study, env_id, profile, args.seed)]
+        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc=args.study)
+        records = Sweep(cells, args.out, args.storage).records()
+        if not report.complete:
+            return 1
+        merged = {env_id: dpo_sweep.merge(args.study, env_id, profile, args.seed, records) for env_id in env_ids}
+        for env_id, record in merged.items():
+            print(f"{env_id}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in record["methods"].items()))
+        result = merged[env_ids[0]] if len(env_ids) == 1 else {"experiment": args.study, "tasks": merged}
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study.")
+        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, metaworld-dpo, robosuite-dpo.")
     if args.merged:
         result["command"] = recorded_command()
         write_json_atomic(args.merged, result)
@@ -268,8 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run a study's grid of cells here or on a Ray cluster, skipping the cells already done")
-    p.add_argument("study", choices=["ppl-study", "check"],
-                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); check: a seconds-long study to try a cluster")
+    p.add_argument("study", choices=["ppl-study", "metaworld-dpo", "robosuite-dpo", "check"],
+                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); metaworld-dpo / robosuite-dpo: the DPO "
+                        "pipeline of notebooks 03 / 05 (a reference cell, then one cell per method); check: a seconds-long study to try a cluster")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
     p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one)")
     p.add_argument("--storage", default=None,
@@ -278,10 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retries", type=int, default=1, help="attempts after a cell raises or its worker dies")
     p.add_argument("--workers", type=int, default=None, help="rollout processes inside a cell (default: all cores here, 1 on Ray)")
     p.add_argument("--merged", default=None, help="also write the merged study record to this file")
-    p.add_argument("--task", nargs="+", default=None, help="ppl-study: only these tasks")
+    p.add_argument("--task", nargs="+", default=None, help="ppl-study: only these tasks; metaworld-dpo: the task(s)")
     p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now")
     p.add_argument("--methods", nargs="+", default=None, help="ppl-study: run only these methods' cells now")
     p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
+    p.add_argument("--seed", type=int, default=0, help="metaworld-dpo / robosuite-dpo: the pipeline's seed")
     p.add_argument("--draws", type=int, default=4, help="check: number of draw cells")
     p.set_defaults(func=cmd_sweep)
 

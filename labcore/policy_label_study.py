@@ -409,41 +409,23 @@ def _scale(config: dict) -> StudyScale:
     return StudyScale(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["scale"].items()})
 
 
-_EPISODE_ARRAYS = ("observations", "actions", "sampled_actions", "action_mean", "action_std", "log_prob", "rewards", "terminations",
-                   "truncations", "success")
-
-
 def save_prepared(prep: PreparedDataset, folder: Path) -> None:
-    """Episodes and both pools as ``.npz`` (every array in its own dtype: a Minari file would store actions as float32,
-    and the recorded densities are of the float64 actions), the rest as JSON."""
+    """Episodes (:mod:`labcore.episode_arrays`, exact dtypes) and both pools as ``.npz``."""
+    from labcore.episode_arrays import save_episodes
+
     folder = Path(folder)
-    lengths = np.array([len(ep) for ep in prep.episodes])
-    np.savez(folder / "episodes.npz", lengths=lengths,
-             **{name: np.concatenate([getattr(ep, name) for ep in prep.episodes]) for name in _EPISODE_ARRAYS if name != "observations"},
-             observations=np.concatenate([ep.observations for ep in prep.episodes]))
-    meta = [{"policy_id": ep.policy_id, "episode_id": ep.episode_id, "job": asdict(ep.job)} for ep in prep.episodes]
-    (folder / "episodes.json").write_text(json.dumps(meta))
+    save_episodes(prep.episodes, folder)
     for name, pool in (("regret", prep.regret_pool), ("return", prep.return_pool)):
         np.savez(folder / f"{name}_pool.npz", episode=pool.episode, start=pool.start, length=pool.length, rewards=pool.rewards, score=pool.score)
 
 
 def load_prepared(folder: Path, stats: dict) -> PreparedDataset:
-    """What :func:`save_prepared` wrote, as a :class:`PreparedDataset` (no BC yet)."""
-    from labcore.envs import EnvSpec
-    from labcore.rollouts import Episode, EpisodeJob
+    """What :func:`save_prepared` wrote, as a :class:`PreparedDataset`."""
+    from labcore.episode_arrays import load_episodes
     from labcore.segment_data import SegmentPool
 
     folder = Path(folder)
-    arrays = np.load(folder / "episodes.npz")
-    meta = json.loads((folder / "episodes.json").read_text())
-    lengths = arrays["lengths"]
-    cuts, obs_cuts = np.cumsum(lengths)[:-1], np.cumsum(lengths + 1)[:-1]
-    split = {name: np.split(arrays[name], obs_cuts if name == "observations" else cuts) for name in _EPISODE_ARRAYS}
-    episodes = []
-    for i, m in enumerate(meta):
-        job = EpisodeJob(EnvSpec(**m["job"]["env"]), **{k: v for k, v in m["job"].items() if k != "env"})
-        episodes.append(Episode(**{name: split[name][i] for name in _EPISODE_ARRAYS}, policy_id=m["policy_id"], job=job,
-                                episode_id=m["episode_id"]))
+    episodes = load_episodes(folder)
     pools = {}
     for name in ("regret", "return"):
         z = np.load(folder / f"{name}_pool.npz")

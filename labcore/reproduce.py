@@ -175,6 +175,11 @@ def reference_rollouts_and_pairs(env_id: str, reference, scale: ReproduceScale, 
                             [PolicySpec("checkpoint", None, str(ref_path))], workers, "reference rollouts", progress)
     for i, ep in enumerate(rollouts):
         ep.episode_id = i
+    return preference_data(rollouts, scale, seed)
+
+
+def preference_data(rollouts: list, scale: ReproduceScale, seed: int = 0) -> PreferenceData:
+    """Stage 3's pairs from the reference's numbered rollouts (the report's rule, ``scale.pairs_per_rollout`` each)."""
     pairs = report_rule_pairs(rollouts, scale.pairs_per_rollout, np.random.default_rng(seed))
     decisive = [p for p in pairs if rollouts[p.episode_a].succeeded != rollouts[p.episode_b].succeeded]
     if not decisive:

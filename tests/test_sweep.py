@@ -214,3 +214,38 @@ def test_the_sweep_command_runs_resumes_and_writes_the_merge(tmp_path, capsys):
     assert len(merged["draws"]) == 3 and merged["command"].startswith("python -m labcore sweep check")
     cells = sweep_check.cells(draws=3)
     assert merged["total"] == sweep_check.merge(Sweep(cells, tmp_path / "run").records())["total"]
+
+
+def test_episodes_saved_as_arrays_come_back_exactly(tmp_path):
+    import numpy as np
+
+    from labcore.episode_arrays import load_episodes, save_episodes
+    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+
+    episodes = run_jobs(collection_jobs("metaworld/door-open-v3", 2, 3, max_episode_steps=20), [PolicySpec("mixture", 0.1, epsilon=0.3)], 1,
+                        "episodes", False)
+    for i, ep in enumerate(episodes):
+        ep.episode_id = i
+    save_episodes(episodes, tmp_path)
+    back = load_episodes(tmp_path)
+    for a, b in zip(episodes, back, strict=True):
+        for field in ("observations", "actions", "sampled_actions", "action_mean", "action_std", "log_prob", "rewards", "success"):
+            x, y = getattr(a, field), getattr(b, field)
+            assert x.dtype == y.dtype and np.array_equal(x, y), field
+        assert (a.policy_id, a.job, a.episode_id) == (b.policy_id, b.job, b.episode_id)
+
+
+def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
+    from labcore import dpo_sweep
+    from labcore.reproduce import reproduce_metaworld_dpo
+
+    whole = json.loads(json.dumps(reproduce_metaworld_dpo("bin-picking-v3", "smoke", workers=1, progress=False)))
+    cells = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke")
+    assert run_sweep(cells, tmp_path / "run", workers=1, progress=False).complete
+    merged = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, tmp_path / "run").records())
+
+    def untimed(record):
+        return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
+    assert untimed(merged) == untimed(whole), "the same numbers, cell by cell or in one pipeline"
+    assert set(merged["timings_s"]) == set(whole["timings_s"])
+    assert (tmp_path / "run" / "artefacts").is_dir() and len(list((tmp_path / "run" / "artefacts").glob("*/dpo.pt"))) == 1

@@ -1,0 +1,164 @@
+"""The course report's DPO pipeline (:mod:`labcore.reproduce`) as a grid of sweep cells (:mod:`labcore.sweep`).
+
+    python -m labcore sweep metaworld-dpo --task bin-picking-v3 --profile paper --out runs/sweeps/metaworld-dpo
+    python -m labcore sweep robosuite-dpo --profile paper --out runs/sweeps/robosuite-dpo [--ray auto]
+
+One *reference* cell per environment and seed runs stages 1-3 (demonstrations,
+the BC reference, its rollouts and their pairs) and evaluates BC; its artefacts
+are the reference's checkpoint and its rollouts (:mod:`labcore.episode_arrays`),
+from which every *method* cell rebuilds the same pairs and trains one method
+(DPO, the two DPOPs, or RLHF: reward model, RWR and PPO) and evaluates it; each
+method cell keeps its final policies as artefacts. On Robosuite Lift a
+*scripted* cell evaluates the controller on the same episodes and a *study*
+cell runs the CPL/PPL study at Lift's sizes. :func:`merge` rebuilds the record
+:func:`labcore.reproduce.reproduce_dpo` writes, from the cell files.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+
+from labcore.sweep import Cell, CellContext
+
+EXPERIMENTS = ("metaworld-dpo", "robosuite-dpo")
+
+
+def _scale(experiment: str, profile: str):
+    if experiment == "metaworld-dpo":
+        from labcore.reproduce import SCALES
+
+        return SCALES[profile]
+    if experiment == "robosuite-dpo":
+        from labcore.lift import DPO_SCALES
+
+        return DPO_SCALES[profile]
+    raise ValueError(f"experiment must be one of {EXPERIMENTS}; got {experiment!r}.")
+
+
+def cells(experiment: str, env_id: str, profile: str, seed: int = 0) -> list[Cell]:
+    """The grid of one environment and seed: reference, one cell per method (and on Lift the scripted and study cells)."""
+    from labcore.reproduce import PREFERENCE_METHODS
+
+    base = {"experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed,
+            "scale": json.loads(json.dumps(asdict(_scale(experiment, profile))))}
+    folder = env_id.replace("/", "__")
+    ref = Cell(f"{env_id}/reference", "labcore.dpo_sweep:reference_cell", base, file=f"{folder}/reference.json", artefacts=True)
+    grid = [ref] + [Cell(f"{env_id}/{name}", "labcore.dpo_sweep:method_cell", {**base, "method": name}, (ref.key,), f"{folder}/{name}.json",
+                         artefacts=True) for name in (*PREFERENCE_METHODS, "rlhf")]
+    if experiment == "robosuite-dpo":
+        grid.append(Cell(f"{env_id}/scripted", "labcore.dpo_sweep:scripted_cell", base, file=f"{folder}/scripted.json"))
+        grid.append(Cell(f"{env_id}/study", "labcore.dpo_sweep:lift_study_cell", base, file=f"{folder}/study.json"))
+    return grid
+
+
+def _rebuilt(config: dict, context: CellContext):
+    """The reference policy and its preference data, from the reference cell's artefacts."""
+    from labcore.episode_arrays import load_episodes
+    from labcore.models import load_policy
+    from labcore.reproduce import preference_data
+
+    (key,) = [k for k in context.inputs if k.endswith("/reference")]
+    folder = context.input_dirs[key]
+    return load_policy(folder / "bc.pt"), preference_data(load_episodes(folder), _scale(config["experiment"], config["profile"]), config["seed"])
+
+
+def reference_cell(config: dict, context: CellContext) -> dict:
+    """Stages 1-3 and BC's evaluation; artefacts ``bc.pt`` and the rollouts."""
+    import numpy as np
+
+    from labcore.episode_arrays import save_episodes
+    from labcore.models import save_policy
+    from labcore.reproduce import collect_demonstrations, evaluate_method, pair_record, reference_rollouts_and_pairs, train_reference
+
+    env_id, seed, scale = config["env_id"], config["seed"], _scale(config["experiment"], config["profile"])
+    timings, clock = {}, time.perf_counter()
+    demos = collect_demonstrations(env_id, scale, seed, context.workers, context.progress)
+    timings["demonstrations"], clock = time.perf_counter() - clock, time.perf_counter()
+    reference, bc_history = train_reference(demos, scale, seed, context.progress)
+    timings["bc"], clock = time.perf_counter() - clock, time.perf_counter()
+    prefs = reference_rollouts_and_pairs(env_id, reference, scale, seed, context.workers, context.progress)
+    timings["rollouts"], clock = time.perf_counter() - clock, time.perf_counter()
+    save_policy(reference, context.artefact_dir / "bc.pt")
+    save_episodes(prefs.rollouts, context.artefact_dir)
+    entry = evaluate_method("bc", reference, None, env_id, scale, None, context.workers, context.progress)
+    timings["evaluation"] = time.perf_counter() - clock
+    return {"reference": {"demo_success_rate": float(np.mean([d.succeeded for d in demos])), "bc_final_mse": bc_history[-1],
+                          "rollout_success_rate": float(np.mean([r.succeeded for r in prefs.rollouts]))},
+            "pairs": {"total": len(prefs.pairs), "success_vs_failure": len(prefs.decisive)}, **pair_record(prefs),
+            "methods": {"bc": entry}, "timings_s": timings}
+
+
+def method_cell(config: dict, context: CellContext) -> dict:
+    """One method trained from the reference on its pairs, evaluated; its final policies are the artefacts."""
+    from labcore.reproduce import evaluate_method, train_preference_method, train_rlhf
+
+    env_id, seed, profile, name = config["env_id"], config["seed"], config["profile"], config["method"]
+    scale = _scale(config["experiment"], profile)
+    reference, prefs = _rebuilt(config, context)
+    clock = time.perf_counter()
+    if name == "rlhf":
+        rlhf = train_rlhf(reference, prefs, scale, env_id, seed, context.workers, None, profile, context.progress)
+        trained = {"rlhf_rwr": (rlhf["rlhf_rwr"], None), "rlhf_ppo": (rlhf["rlhf_ppo"], rlhf["ppo_history"])}
+        extra = {"reward_model": rlhf["reward_history"][-1] if rlhf["reward_history"] else None}
+        train_key = "train_rlhf"
+    else:
+        result = train_preference_method(name, reference, prefs, scale, seed, env_id=env_id, profile=profile, progress=context.progress)
+        trained, extra, train_key = {name: (result.policy, result.history)}, {}, f"train_{name}"
+    timings, clock = {train_key: time.perf_counter() - clock}, time.perf_counter()
+    methods = {key: evaluate_method(key, policy, history, env_id, scale, context.artefact_dir, context.workers, context.progress)
+               for key, (policy, history) in trained.items()}
+    timings["evaluation"] = time.perf_counter() - clock
+    return {"methods": methods, **extra, "timings_s": timings}
+
+
+def scripted_cell(config: dict, context: CellContext) -> dict:
+    """Lift's scripted controller (noise 0) on the evaluation episodes: the ceiling BC is measured against."""
+    from labcore.policies import scripted_policy
+    from labcore.rollouts import PolicySpec, evaluate
+
+    env_id, scale = config["env_id"], _scale(config["experiment"], config["profile"])
+    clock = time.perf_counter()
+    ev = evaluate(env_id, PolicySpec("scripted", 0.0), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=context.workers,
+                  max_episode_steps=scale.max_episode_steps, progress=context.progress)
+    return {"scripted_controller": {"policy_id": scripted_policy(env_id, 0.0).policy_id, **ev.as_dict()},
+            "timings_s": {"scripted_evaluation": time.perf_counter() - clock}}
+
+
+def lift_study_cell(config: dict, context: CellContext) -> dict:
+    """The CPL/PPL study at Lift's sizes (:mod:`labcore.lift`)."""
+    from labcore.lift import STUDY_SCALES
+    from labcore.ppl_study import run_ppl_study
+
+    study = run_ppl_study(config["profile"], config["seed"], context.workers, context.progress, scale=STUDY_SCALES[config["profile"]],
+                          experiment="ppl-robosuite")
+    return {"policy_label_study": study, "timings_s": {f"study/{k}": v for k, v in study["timings_s"].items()}}
+
+
+def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[str, dict]) -> dict:
+    """The record :func:`labcore.reproduce.reproduce_dpo` writes (plus Lift's extras), or a ``ValueError`` naming missing cells."""
+    grid = cells(experiment, env_id, profile, seed)
+    missing = [c.key for c in grid if c.key not in records]
+    if missing:
+        raise ValueError(f"{experiment} on {env_id} is incomplete: missing cells {missing}; run the sweep again.")
+    ref = records[f"{env_id}/reference"]
+    methods, timings, extra = dict(ref["methods"]), {}, {}
+    order = [c.key for c in grid]
+    for key in order:
+        record = records[key]
+        if key != f"{env_id}/reference":
+            methods.update(record.get("methods", {}))
+            for name in ("reward_model", "scripted_controller", "policy_label_study"):
+                if name in record:
+                    extra[name] = record[name]
+        for stage, seconds in record["timings_s"].items():
+            timings[stage] = timings.get(stage, 0.0) + seconds
+    record = {
+        "experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": asdict(_scale(experiment, profile)),
+        "selection": "final policy of each method; evaluation seeds 0.. are disjoint from the training data's 1000..",
+        "reference": ref["reference"], "pairs": ref["pairs"], "decisive_pairs": ref["decisive_pairs"], "rollout_returns": ref["rollout_returns"],
+        "reward_model": extra.pop("reward_model", None), "methods": methods, **extra, "timings_s": timings,
+        "total_s": float(sum(timings.values())),
+    }
+    return record
