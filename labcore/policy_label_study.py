@@ -521,8 +521,13 @@ def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CE
             "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}
 
 
-def difference_interval(a: dict, b: dict, z: float = 1.96) -> tuple[float, float, float]:
-    """``p_a - p_b`` of two pooled entries with a normal-approximation interval: ``(difference, low, high)``."""
+def difference_interval(a: dict, b: dict) -> tuple[float, float, float]:
+    """``p_a - p_b`` of two pooled entries with Newcombe's 95% interval from the two Wilson intervals: ``(difference, low, high)``.
+
+    ``low = d - sqrt((p_a - l_a)^2 + (u_b - p_b)^2)``, ``high = d + sqrt((u_a - p_a)^2 + (p_b - l_b)^2)`` (Newcombe 1998, method
+    10). Unlike the normal approximation it does not shrink to a point when both rates are 0 or 1.
+    """
     pa, pb = a["success_rate"], b["success_rate"]
-    se = float(np.sqrt(pa * (1 - pa) / a["episodes"] + pb * (1 - pb) / b["episodes"]))
-    return pa - pb, pa - pb - z * se, pa - pb + z * se
+    (la, ua), (lb, ub) = a["ci95"], b["ci95"]
+    d = pa - pb
+    return d, d - float(np.hypot(pa - la, ub - pb)), d + float(np.hypot(ua - pa, pb - lb))

@@ -315,3 +315,15 @@ def test_learning_rate_warms_up_then_decays():
     assert learning_rate_factor(10, cfg) == pytest.approx(1.0) and learning_rate_factor(60, cfg) == pytest.approx(0.5)
     assert learning_rate_factor(110, cfg) == pytest.approx(0.0, abs=1e-12)
     assert learning_rate_factor(60, SegmentTrainingConfig(steps=110, warmup_steps=10, lr_decay="constant")) == 1.0
+
+
+def test_the_difference_interval_is_newcombes_and_stays_open_at_the_ceiling():
+    from labcore.rollouts import wilson_interval
+
+    def entry(successes, n):
+        return {"success_rate": successes / n, "ci95": list(wilson_interval(successes, n)), "episodes": n}
+    d, lo, hi = study.difference_interval(entry(56, 70), entry(48, 80))
+    # Newcombe (1998), Statistics in Medicine 17:873, example (a), method 10: 0.2000 (0.0524, 0.3339)
+    assert (round(d, 4), round(lo, 4), round(hi, 4)) == (0.2, 0.0524, 0.3339)
+    d, lo, hi = study.difference_interval(entry(100, 100), entry(100, 100))
+    assert d == 0 and lo < 0 < hi, "two perfect scores are within the noise of each other, not exactly equal"
