@@ -134,8 +134,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     from labcore.paths import display_path
 
-    profile = args.profile or os.environ.get("LAB_PROFILE", "lab")
-    retries = args.retries
+    profile, retries = args.profile, args.retries  # main() has set the profile from $LAB_PROFILE when not given
     if args.study == "check":
         from labcore import sweep_check
         from labcore.sweep import Sweep, run_sweep

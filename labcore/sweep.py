@@ -218,7 +218,7 @@ class Sweep:
                         if key not in needed and missing:
                             needed.add(key)
                             changed = True
-        return [c for c in self.cells if c.key in needed], [c.key for c in self.cells if c.key not in needed]
+        return [c for c in self.cells if c.key in needed], [c.key for c in self.cells if c.key not in needed and c.key in done]
 
     def finish(self, cell: Cell, result: dict, seconds: float, attempts: int) -> dict:
         record = dict(result)
