@@ -341,7 +341,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     global _ARGV
-    _ARGV = None if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     if getattr(args, "profile", "unset") is None:
         from labcore.profiles import current_profile
@@ -349,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         args.profile = current_profile()
     from labcore.parallel import interrupts_stop_the_process
 
+    _ARGV = None if argv is None else list(argv)
     try:
         with interrupts_stop_the_process():  # Ctrl-C or `kill PID` stops workers and writes nothing
             return args.func(args)
@@ -360,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         # damaged datasets (DatasetError) and checkpoints raise ValueErrors whose message names the file and the fix
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:
+        _ARGV = None  # later calls of recorded_command() outside main() read sys.argv again
 
 if __name__ == "__main__":
     sys.exit(main())
