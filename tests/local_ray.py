@@ -19,7 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
+from labcore.sweep import RAY_ENV
+
 OBJECT_STORE_BYTES = 100_000_000  # Ray reserves 7.5 GB per node by default
 
 
@@ -80,12 +81,11 @@ class LocalRayCluster:
         order = ([p for p, c in procs.items() if "raylet/raylet" in c]
                  + [p for p, c in procs.items() if "raylet/raylet" not in c and "gcs_server" not in c]
                  + [p for p, c in procs.items() if "gcs_server" in c])
-        for group in (order,):
-            for pid in group:
-                try:
-                    os.kill(pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
+        for pid in order:
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline and any(_alive(p) for p in order):
             time.sleep(0.2)

@@ -146,7 +146,9 @@ DRIVER = textwrap.dedent("""
 
 
 def _driver(tmp_path: Path, address: str, sleep_s: float) -> subprocess.Popen:
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="disabled")
+    from labcore.sweep import RAY_ENV
+
+    env = dict(os.environ, **RAY_ENV)
     return subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path / "run"), str(tmp_path / "notes"), address, str(sleep_s)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
