@@ -84,7 +84,8 @@ def train_bc(episodes: list[Episode], config: BCConfig = BCConfig(), progress: b
     torch.manual_seed(config.seed)
     policy = policy_from_config(GaussianMLPConfig(obs_dim=obs.shape[1], act_dim=actions.shape[1], init_log_std=config.log_std,
                                                   squash=config.squash, truncate=config.truncate, learn_log_std=config.learn_log_std))
-    optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    # fused: one kernel updates every parameter (the unfused update was a quarter of a 256-sample step on two cores)
+    optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr, fused=True)
     obs_t, act_t = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(actions, dtype=torch.float32)
     history = []
     bar = tqdm(range(config.epochs), desc=f"BC on {len(obs)} steps", disable=not progress)

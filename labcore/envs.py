@@ -124,11 +124,61 @@ class EnvSpec:
     """Episode length before truncation."""
 
 
-@functools.lru_cache(maxsize=32)
-def _metaworld_benchmark(task: str, benchmark_seed: int):
+@dataclass(frozen=True)
+class MetaWorldGoals:
+    """What the lab uses of ``metaworld.MT1(task, seed=benchmark_seed)``: the task's class and its 50 goal configurations."""
+
+    train_classes: dict
+    """``{task: environment class}``, as ``MT1.train_classes``."""
+    train_tasks: list
+    """The 50 ``metaworld.Task`` tuples, as ``MT1.train_tasks``."""
+
+
+def goal_cache_dir():
+    """Where :func:`_metaworld_benchmark` keeps goal sets: ``<runs>/cache/metaworld-<version>/``."""
+    from importlib.metadata import version
+
+    from labcore.paths import runs_root
+
+    return runs_root() / "cache" / f"metaworld-{version('metaworld')}"
+
+
+@functools.lru_cache(maxsize=256)
+def _metaworld_benchmark(task: str, benchmark_seed: int) -> MetaWorldGoals:
+    """``MT1(task, seed=benchmark_seed)``'s goals, kept on disk once drawn.
+
+    Drawing them resets a fresh environment 50 times (about 0.65 s); a paper-scale
+    study draws a few hundred goal sets, in every worker process again, and
+    Meta-World keeps no cache of its own. The goals are a pure function of the task,
+    the seed and Meta-World's version (the folder's name), so a file written once
+    (atomically) serves every later process; an unreadable file is drawn again.
+    """
+    import pickle
+
     import metaworld
 
-    return metaworld.MT1(task, seed=benchmark_seed)
+    path = goal_cache_dir() / f"{task}_seed{int(benchmark_seed)}.pkl"
+    try:
+        tasks = [metaworld.Task(env_name=name, data=data) for name, data in pickle.loads(path.read_bytes())]
+        if len(tasks) == GOALS_PER_SEED and all(t.env_name == task for t in tasks):
+            return MetaWorldGoals({task: _metaworld_class(task)}, tasks)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError):
+        pass
+    benchmark = metaworld.MT1(task, seed=benchmark_seed)
+    try:
+        from labcore.atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(pickle.dumps([(t.env_name, t.data) for t in benchmark.train_tasks]))
+    except OSError:  # a read-only runs folder: work without the cache
+        pass
+    return MetaWorldGoals(dict(benchmark.train_classes), list(benchmark.train_tasks))
+
+
+def _metaworld_class(task: str):
+    from metaworld import env_dict
+
+    return env_dict.ALL_V3_ENVIRONMENTS[task]
 
 
 class MetaWorldSuccess(gym.Wrapper):

@@ -45,13 +45,17 @@ ceiling), 84% at -1.6, 74% at -1.4 and 42% at -1.2. Meta-World's -1 (std 0.37) w
 
 DPO_SCALES = {
     "smoke": ReproduceScale(demos=30, bc_epochs=100, rollouts=20, pairs_per_rollout=5, epochs=2, eval_seeds=1, eval_goals=4,
-                            ppo_iterations=2, ppo_episodes=4, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+                            ppo_iterations=2, ppo_episodes=4, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD,
+                            precision="float32"),
     "lab": ReproduceScale(demos=200, bc_epochs=150, rollouts=200, pairs_per_rollout=10, epochs=20, eval_seeds=1, eval_goals=50,
-                          ppo_iterations=8, ppo_episodes=16, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+                          ppo_iterations=8, ppo_episodes=16, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD,
+                          precision="float32"),
     "paper": ReproduceScale(demos=400, bc_epochs=150, rollouts=400, pairs_per_rollout=10, epochs=20, eval_seeds=4, eval_goals=50,
-                            ppo_iterations=30, ppo_episodes=32, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
+                            ppo_iterations=30, ppo_episodes=32, max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD,
+                            precision="float32"),
 }
-"""DPO pipeline sizes. Robosuite steps about 20 times slower than Meta-World, so the paper profile has 400
+"""DPO pipeline sizes, trained in float32, as the committed Lift results were (on Lift the simulator, not training, takes
+the time). Robosuite steps about 20 times slower than Meta-World, so the paper profile has 400
 demonstrations and rollouts (Meta-World: 2,500 and 1,000) and PPO 30 rounds of 32 episodes (the course report's 60 x 64
 would take about 40 minutes alone); evaluation is 200 episodes per method. BC trains for 150 epochs, not
 Meta-World's 60: on Lift's 10-20 thousand steps, 60 epochs left BC at 10% success and 150 reached 98%

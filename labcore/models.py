@@ -142,7 +142,7 @@ class GaussianMLPPolicy(nn.Module):
     @torch.no_grad()
     def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Behaviour-policy interface (numpy in, numpy out) used by rollouts (unbounded policies)."""
-        mu = self.mean(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
+        mu = self.mean(torch.from_numpy(np.array(obs, dtype=np.float32)))  # one copy and cast, no tensor-construction path
         return mu.numpy().astype(np.float64), torch.exp(self.log_std).expand_as(mu).numpy().astype(np.float64)
 
     @property

@@ -142,13 +142,21 @@ SQUASH_LIMIT = 0.995
 experts saturate at +-1, where the pre-tanh mean would be infinite."""
 
 
+#: Meta-World's scripted experts warn on every step whose gain exceeds [-1, 1], which they do by design (the
+#: environment clips). One filter for that message from that module, installed once, is much cheaper than a
+#: ``warnings.catch_warnings()`` block per step (about 15 us of a 350 us simulator step) and hides nothing else.
+_SCRIPTED_GAIN_WARNING = dict(action="ignore", message="Constant\\(s\\) may be too high", category=UserWarning, module="metaworld")
+
+
 def _expert_mean(expert, obs: np.ndarray) -> np.ndarray:
+    # a copy: some experts edit the array they are given (door opening shifts obs[4] by 0.05 in place)
+    return np.asarray(expert.get_action(np.array(obs, dtype=np.float64, copy=True)), dtype=np.float64)
+
+
+def _quiet_scripted_gains() -> None:
     import warnings
 
-    with warnings.catch_warnings():  # the scripted gains exceed [-1, 1] by design; the lab clips
-        warnings.simplefilter("ignore", UserWarning)
-        # a copy: some experts edit the array they are given (door opening shifts obs[4] by 0.05 in place)
-        return np.asarray(expert.get_action(np.array(obs, dtype=np.float64, copy=True)), dtype=np.float64)
+    warnings.filterwarnings(**_SCRIPTED_GAIN_WARNING)
 
 
 class NoisyScriptedPolicy:
@@ -162,6 +170,7 @@ class NoisyScriptedPolicy:
         if task not in ENV_POLICY_MAP:
             raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)}.")
         self._expert = ENV_POLICY_MAP[task]()
+        _quiet_scripted_gains()
         self.noise_std = float(noise_std)
         self.policy_id = f"scripted/{task}/noise={self.noise_std:g}"
 
@@ -209,6 +218,7 @@ class UniformMixtureScriptedPolicy:
         if task not in ENV_POLICY_MAP:
             raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)}.")
         self._expert = ENV_POLICY_MAP[task]()
+        _quiet_scripted_gains()
         self.epsilon, self.noise_std, self.distractor = float(epsilon), float(noise_std), distractor
         self.mislocation = mislocation_for(task)
         tag = "" if distractor == "uniform" else f"/{distractor}"

@@ -57,7 +57,7 @@ from labcore.oracle import restore_check
 from labcore.paths import RESULTS_DIR, runs_dir
 from labcore.policies import mislocation_for
 from labcore.profiles import PROFILES
-from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
+from labcore.rollouts import PolicySpec, collection_jobs, difference_interval, evaluate, run_jobs, wilson_interval  # noqa: F401 - difference_interval: notebook 04 reads it from here
 from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
 from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
 from labcore.training import EpisodeTensors
@@ -519,15 +519,3 @@ def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CE
     return {"experiment": "ppl-study", "profile": profile, "scale": asdict(scale), "method_settings": METHOD_DEFAULTS,
             "labels": "oracle regret (scripted expert's value by state restore); return labels for the *_return contrasts",
             "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}
-
-
-def difference_interval(a: dict, b: dict) -> tuple[float, float, float]:
-    """``p_a - p_b`` of two pooled entries with Newcombe's 95% interval from the two Wilson intervals: ``(difference, low, high)``.
-
-    ``low = d - sqrt((p_a - l_a)^2 + (u_b - p_b)^2)``, ``high = d + sqrt((u_a - p_a)^2 + (p_b - l_b)^2)`` (Newcombe 1998, method
-    10). Unlike the normal approximation it does not shrink to a point when both rates are 0 or 1.
-    """
-    pa, pb = a["success_rate"], b["success_rate"]
-    (la, ua), (lb, ub) = a["ci95"], b["ci95"]
-    d = pa - pb
-    return d, d - float(np.hypot(pa - la, ub - pb)), d + float(np.hypot(ua - pa, pb - lb))

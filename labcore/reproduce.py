@@ -74,6 +74,11 @@ class ReproduceScale:
     """Episode length (the report's 150 on Meta-World)."""
     bc_log_std: float = -1.0
     """Fixed log std of the BC policy (and so of every policy fine-tuned from it): the noise of its stochastic rollouts."""
+    precision: str = "bfloat16"
+    """Arithmetic of DPO's, DPOP's and the reward model's forward passes while they train
+    (:attr:`labcore.training.PreferenceConfig.precision`, :attr:`labcore.rlhf.RLHFConfig.precision`): ``bfloat16``
+    makes an epoch about 1.6 times faster on CPUs with bfloat16 matrix units and leaves the paper-scale results within
+    their intervals (``assets/results/metaworld-dpo_*_paper.json`` against the float32 runs kept beside them)."""
 
 
 SCALES = {
@@ -201,7 +206,7 @@ def train_preference_method(name: str, reference, prefs: PreferenceData, scale: 
     """
     if name not in PREFERENCE_METHODS:
         raise ValueError(f"unknown preference method {name!r}; choose from {', '.join(PREFERENCE_METHODS)}.")
-    cfg = PreferenceConfig(epochs=scale.epochs if epochs is None else epochs, seed=seed, **PREFERENCE_METHODS[name])
+    cfg = PreferenceConfig(epochs=scale.epochs if epochs is None else epochs, seed=seed, precision=scale.precision, **PREFERENCE_METHODS[name])
     with closing_loggers(curve_loggers(rrd_dir, env_id, profile, name, cfg.epochs, live)) as callbacks:
         return train_preferences(reference, prefs.data, prefs.index, cfg, on_epoch=callbacks, progress=progress, loss_fn=loss_fn)
 
@@ -212,7 +217,7 @@ def train_rlhf(reference, prefs: PreferenceData, scale: ReproduceScale, env_id: 
 
     Returns ``{"reward_history", "rlhf_rwr": policy, "rlhf_ppo": policy, "ppo_history"}``; ``live`` streams PPO's curves.
     """
-    rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed)
+    rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed, precision=scale.precision)
     reward_model, reward_history = train_reward_model(prefs.data, prefs.strict_index, rlhf_cfg, progress)
     rwr_policy, _ = rwr_finetune(reference, prefs.data, reward_model, rlhf_cfg, progress)
     ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,

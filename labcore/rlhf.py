@@ -21,7 +21,7 @@ from torch import nn
 
 from labcore import objectives as obj
 from labcore.models import GaussianMLPPolicy, layernorm_mlp
-from labcore.training import EpisodeTensors, PairIndex
+from labcore.training import EpisodeTensors, PairIndex, bfloat16_forward
 
 
 class RewardModel(nn.Module):
@@ -31,13 +31,19 @@ class RewardModel(nn.Module):
         super().__init__()
         self.net = layernorm_mlp(obs_dim + act_dim, hidden, 1)
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Per-step rewards: ``[..., obs_dim]``, ``[..., act_dim]`` -> ``[...]``."""
-        return self.net(torch.cat([obs, actions], -1)).squeeze(-1)
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, precision: str = "float32") -> torch.Tensor:
+        """Per-step rewards: ``[..., obs_dim]``, ``[..., act_dim]`` -> ``[...]`` (``precision``: see :class:`RLHFConfig`)."""
+        x = torch.cat([obs, actions], -1)
+        if precision == "bfloat16":
+            return bfloat16_forward(self.net, x).squeeze(-1)
+        if precision != "float32":
+            raise ValueError(f"precision must be 'float32' or 'bfloat16'; got {precision!r}.")
+        return self.net(x).squeeze(-1)
 
-    def segment_return(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, pooling: str) -> torch.Tensor:
+    def segment_return(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, pooling: str,
+                       precision: str = "float32") -> torch.Tensor:
         """Pooled predicted return ``[B]`` of segments ``[B, T]`` (``sum`` or ``mean`` over unmasked steps)."""
-        r = self(obs, actions) * mask
+        r = self(obs, actions, precision) * mask
         if pooling == "sum":
             return r.sum(-1)
         if pooling == "mean":
@@ -63,6 +69,9 @@ class RLHFConfig:
     """RWR passes over the rollouts."""
     rwr_lr: float = 1e-5
     """RWR Adam learning rate."""
+    precision: str = "float32"
+    """Arithmetic of the reward model's forward passes while it is fitted: ``float32`` or ``bfloat16``
+    (:func:`labcore.training.bfloat16_forward`); its rewards for RWR's weights and for PPO are computed in float32."""
     seed: int = 0
     """Seeds the reward model's weights and both minibatch orders."""
 
@@ -82,8 +91,8 @@ def train_reward_model(data: EpisodeTensors, pairs: PairIndex, cfg: RLHFConfig, 
         for k in range(0, len(order), cfg.batch_size):
             i = order[k:k + cfg.batch_size]
             ew, el = pairs.episode_w[i], pairs.episode_l[i]
-            Rw = model.segment_return(data.obs[ew], data.actions[ew], pairs.window_w[i] * data.mask[ew], cfg.pooling)
-            Rl = model.segment_return(data.obs[el], data.actions[el], pairs.window_l[i] * data.mask[el], cfg.pooling)
+            Rw = model.segment_return(data.obs[ew], data.actions[ew], pairs.window_w[i] * data.mask[ew], cfg.pooling, cfg.precision)
+            Rl = model.segment_return(data.obs[el], data.actions[el], pairs.window_l[i] * data.mask[el], cfg.pooling, cfg.precision)
             loss = obj.bradley_terry_loss(Rw, Rl)
             optimiser.zero_grad()
             loss.mean().backward()

@@ -6,8 +6,19 @@ result: the episode seed drives both ``env.reset(seed=...)`` and the
 ``numpy.random.Generator`` of the action noise. Workers are processes
 (:func:`labcore.parallel.map_in_workers`, which ends them all on an
 interrupt), one per core by default; each keeps its environments
-and policies alive between jobs, because building a Meta-World benchmark costs
-about 0.7 s.
+and policies alive between jobs, because building a Meta-World environment costs
+about 0.13 s (and its goal set 0.65 s the first time, see :mod:`labcore.envs`).
+
+Episodes of a learned (checkpoint) policy run :data:`LOCKSTEP_ENVS` at a time
+in one worker (:func:`run_lockstep`), so that the policy is asked once per step
+for all of them; such an episode is reproduced by its group of jobs, which
+:func:`run_jobs` forms before dispatching, whatever the number of workers.
+Scripted and mixture policies run episode by episode (:func:`run_episode`). The
+loops write into arrays sized once per episode and compute the Gaussian
+log-densities after the last step: step for step the same numbers as
+:func:`labcore.policies.sample_action` followed by ``env.step``, without the
+per-step bookkeeping (``labcore.benchmarks.rollout_speed`` measures both
+against the simulator's own ``env.step``).
 
 Evaluation follows the course report: deterministic actions (the mean), every
 goal of ``n_seeds`` benchmark seeds x 50 goals, success if any step succeeds;
@@ -25,7 +36,7 @@ import numpy as np
 
 from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env_from_spec, set_goal
 from labcore.parallel import map_in_workers
-from labcore.policies import BehaviourPolicy, mixture_policy, sample_action, scripted_policy
+from labcore.policies import BehaviourPolicy, gaussian_log_density, mixture_policy, sample_action, scripted_policy
 
 
 @dataclass(frozen=True)
@@ -143,45 +154,156 @@ class Episode:
         return float(np.sum(self.rewards * gamma ** np.arange(len(self.rewards))))
 
 
+class _EpisodeBuffers:
+    """Preallocated per-step arrays for one episode, grown if an environment runs past its announced length.
+
+    Appending to Python lists and stacking at the end cost about a tenth of a
+    simulator step; writing rows of arrays sized once per episode costs almost nothing.
+    """
+
+    def __init__(self, obs: np.ndarray, act_dim: int, capacity: int):
+        obs_dim = len(obs)
+        self.observations = np.empty((capacity + 1, obs_dim))
+        self.observations[0] = obs
+        self.per_step = {"actions": np.empty((capacity, act_dim)), "sampled_actions": np.empty((capacity, act_dim)),
+                         "action_mean": np.empty((capacity, act_dim)), "action_std": np.empty((capacity, act_dim)),
+                         "log_prob": np.empty(capacity), "rewards": np.empty(capacity), "terminations": np.empty(capacity, bool),
+                         "truncations": np.empty(capacity, bool), "success": np.empty(capacity, bool)}
+
+    def ensure(self, t: int) -> None:
+        """Room for step ``t`` (0-based)."""
+        capacity = len(self.per_step["rewards"])
+        if t < capacity:
+            return
+        self.observations = np.concatenate([self.observations, np.empty_like(self.observations[1:])])
+        self.per_step = {k: np.concatenate([v, np.empty_like(v)]) for k, v in self.per_step.items()}
+
+    def arrays(self, steps: int) -> dict[str, np.ndarray]:
+        out = {k: v[:steps].copy() for k, v in self.per_step.items()}
+        out["observations"] = self.observations[:steps + 1].copy()
+        return out
+
+
 def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob, on_step: Callable[[int], None] | None = None) -> Episode:
     """Roll out one episode of ``policy`` in ``env`` as ``job`` describes.
 
     ``on_step(t)``, if given, is called after the reset (``t = 0``) and after
     every step ``t = 1..T``, e.g. to capture the simulator state for a viewer.
+
+    Step for step this is :func:`labcore.policies.sample_action` followed by
+    ``env.step`` (the tests compare the two bit for bit); what it saves is
+    bookkeeping: arrays written in place, and the Gaussian log-densities computed
+    for the whole episode at once after the last step.
     """
     rng = np.random.default_rng(job.seed)
     obs, _ = env.reset(seed=job.seed)
     if on_step is not None:
         on_step(0)
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
-    observations, records, rewards, terms, truncs, success = [np.asarray(obs, np.float64)], [], [], [], [], []
+    action_dtype = env.action_space.dtype
+    buffers = _EpisodeBuffers(np.asarray(obs, np.float64), len(low), max(1, int(job.env.max_episode_steps)))
+    bounded = hasattr(policy, "sample_bounded")
+    t = 0
     while True:
-        step = sample_action(policy, obs, rng, low, high, deterministic=job.deterministic)
-        obs, reward, terminated, truncated, info = env.step(step.executed.astype(env.action_space.dtype))
-        observations.append(np.asarray(obs, np.float64))
-        records.append(step)
-        rewards.append(reward)
-        terms.append(terminated)
-        truncs.append(truncated)
-        success.append(bool(info.get("success", False)))
+        buffers.ensure(t)
+        row = buffers.per_step
+        if bounded:
+            step = sample_action(policy, obs, rng, low, high, deterministic=job.deterministic)
+            sampled, executed, mean, std = step.sampled, step.executed, step.mean, step.std
+            row["log_prob"][t] = step.log_prob
+        else:  # sample_action's Gaussian branch, its log-density left for after the episode
+            mean, std = policy.action_distribution(obs)
+            mean = np.asarray(mean, dtype=np.float64)
+            std = np.zeros_like(mean) if job.deterministic else np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+            if not np.isfinite(mean).all():
+                raise FloatingPointError(f"policy {policy.policy_id!r} produced a non-finite action mean {mean}.")
+            sampled = mean + std * rng.standard_normal(mean.shape)
+            executed = np.clip(sampled, low, high)
+        row["sampled_actions"][t], row["actions"][t], row["action_mean"][t], row["action_std"][t] = sampled, executed, mean, std
+        obs, reward, terminated, truncated, info = env.step(executed.astype(action_dtype))
+        buffers.observations[t + 1] = obs
+        row["rewards"][t], row["terminations"][t], row["truncations"][t] = reward, terminated, truncated
+        row["success"][t] = bool(info.get("success", False))
+        t += 1
         if on_step is not None:
-            on_step(len(records))
+            on_step(t)
         if terminated or truncated:
             break
-    return Episode(
-        observations=np.stack(observations),
-        actions=np.stack([r.executed for r in records]),
-        sampled_actions=np.stack([r.sampled for r in records]),
-        action_mean=np.stack([r.mean for r in records]),
-        action_std=np.stack([r.std for r in records]),
-        log_prob=np.array([r.log_prob for r in records]),
-        rewards=np.array(rewards, dtype=np.float64),
-        terminations=np.array(terms, dtype=bool),
-        truncations=np.array(truncs, dtype=bool),
-        success=np.array(success, dtype=bool),
-        policy_id=policy.policy_id,
-        job=job,
-    )
+    arrays = buffers.arrays(t)
+    if not bounded:
+        arrays["log_prob"] = np.asarray(gaussian_log_density(arrays["sampled_actions"], arrays["action_mean"], arrays["action_std"]), np.float64)
+    return Episode(**arrays, policy_id=policy.policy_id, job=job)
+
+
+#: Episodes of a learned policy one worker steps side by side, so that the policy is called once per step for all of
+#: them (one [K, obs_dim] forward pass instead of K single-row ones; a single-row pass costs about a sixth of a
+#: simulator step). Jobs are grouped in their given order *before* they are dispatched, so the numbers do not depend
+#: on the number of workers. A batched forward pass may round differently from a single-row one in the last bit, so
+#: these episodes are reproducible as groups (:func:`run_lockstep`), not one by one with :func:`run_episode`.
+LOCKSTEP_ENVS = 5
+
+
+def run_lockstep(envs: Sequence, policy, jobs: Sequence[EpisodeJob]) -> list[Episode]:
+    """Episodes of a batchable policy in ``len(jobs)`` environments stepped side by side.
+
+    ``policy.action_distribution(obs: [k, obs_dim]) -> (mean [k, act_dim], std)``. Each episode draws its
+    noise from its own ``numpy.random.Generator`` seeded with its job's seed, in the order
+    :func:`run_episode` does, and records the same fields; deterministic jobs play the mean (a bounded
+    policy's ``tanh`` of it). A bounded policy samples itself (``sample_bounded``), so it can only be
+    stepped side by side deterministically. An environment that finishes leaves the batch; the others go on.
+    """
+    if len(envs) != len(jobs) or not jobs:
+        raise ValueError(f"need one environment per job; got {len(envs)} environments for {len(jobs)} jobs.")
+    bounded = hasattr(policy, "sample_bounded")
+    if bounded and not all(job.deterministic for job in jobs):
+        raise ValueError("a bounded policy samples its own actions: step it side by side only deterministically, or use run_episode.")
+    low, high = envs[0].action_space.low.astype(np.float64), envs[0].action_space.high.astype(np.float64)
+    action_dtype = envs[0].action_space.dtype
+    rngs = [np.random.default_rng(job.seed) for job in jobs]
+    current, buffers = [], []
+    for env, job in zip(envs, jobs):
+        obs, _ = env.reset(seed=job.seed)
+        current.append(np.asarray(obs, np.float64))
+        buffers.append(_EpisodeBuffers(current[-1], len(low), max(1, int(job.env.max_episode_steps))))
+    zeros = np.zeros(len(low))
+    steps = [0] * len(jobs)
+    active = list(range(len(jobs)))
+    while active:
+        mean, std = policy.action_distribution(np.stack([current[i] for i in active]))
+        mean = np.asarray(mean, dtype=np.float64).reshape(len(active), len(low))
+        std = np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+        if not np.isfinite(mean).all():
+            raise FloatingPointError(f"policy {policy.policy_id!r} produced a non-finite action mean.")
+        still = []
+        for row, i in enumerate(active):
+            t, buf, job = steps[i], buffers[i], jobs[i]
+            buf.ensure(t)
+            rec = buf.per_step
+            if bounded:  # deterministic: the mean's tanh, as sample_bounded plays it
+                sampled = executed = np.tanh(mean[row])
+                row_std = zeros
+            else:  # run_episode's Gaussian step
+                row_std = zeros if job.deterministic else std[row]
+                sampled = mean[row] + row_std * rngs[i].standard_normal(len(low))
+                executed = np.clip(sampled, low, high)
+            rec["sampled_actions"][t], rec["actions"][t], rec["action_mean"][t], rec["action_std"][t] = sampled, executed, mean[row], row_std
+            obs, reward, terminated, truncated, info = envs[i].step(executed.astype(action_dtype))
+            current[i] = buf.observations[t + 1] = obs
+            rec["rewards"][t], rec["terminations"][t], rec["truncations"][t] = reward, terminated, truncated
+            rec["success"][t] = bool(info.get("success", False))
+            steps[i] = t + 1
+            if not (terminated or truncated):
+                still.append(i)
+        active = still
+    episodes = []
+    for buf, job, n in zip(buffers, jobs, steps):
+        arrays = buf.arrays(n)
+        if bounded:
+            arrays["log_prob"] = np.full(n, np.inf)  # a deterministic policy's density is a Dirac delta
+        else:
+            arrays["log_prob"] = np.asarray(gaussian_log_density(arrays["sampled_actions"], arrays["action_mean"], arrays["action_std"]), np.float64)
+        episodes.append(Episode(**arrays, policy_id=policy.policy_id, job=job))
+    return episodes
 
 
 # Per-process caches: environments by spec without the goal, policies by spec.
@@ -193,12 +315,29 @@ def _env_for(spec: EnvSpec):
     if spec.env_id.startswith("robosuite/"):  # one task, no goal list: the episode seed places the cube (and building costs ~5 s)
         key = (spec.env_id, spec.max_episode_steps)
     else:
-        key = (spec.env_id, spec.benchmark_seed, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+        # one Meta-World environment serves every benchmark seed: re-targeted, it runs the same episodes as a fresh one (tested)
+        key = (spec.env_id, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
     if key not in _ENVS:
         _ENVS[key] = make_env_from_spec(spec)
     env = _ENVS[key]
     set_goal(env, spec)  # environments are reused across goals: building a Meta-World one costs ~0.7 s
     return env
+
+
+def _envs_for(specs: Sequence[EnvSpec]) -> list:
+    """``len(specs)`` distinct environments, one per spec (cached per process like :func:`_env_for`)."""
+    envs, used = [], {}
+    for spec in specs:
+        # a Meta-World environment re-targeted across benchmark seeds runs the same episodes as a fresh one (tested)
+        key = ("lockstep", spec.env_id, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+        pool = _ENVS.setdefault(key, [])
+        k = used.get(key, 0)
+        if k == len(pool):
+            pool.append(make_env_from_spec(spec))
+        used[key] = k + 1
+        set_goal(pool[k], spec)
+        envs.append(pool[k])
+    return envs
 
 
 def _policy_key(spec: PolicySpec, env_id: str) -> tuple:
@@ -218,6 +357,31 @@ def _run_job(args: tuple[EpisodeJob, tuple[PolicySpec, ...]]) -> Episode:
     return run_episode(_env_for(job.env), _POLICIES[key], job)
 
 
+def _run_group(args: tuple[tuple[EpisodeJob, ...], tuple[PolicySpec, ...]]) -> list[Episode]:
+    jobs, specs = args
+    key = _policy_key(specs[jobs[0].policy_index], jobs[0].env.env_id)
+    if key not in _POLICIES:
+        _POLICIES[key] = specs[jobs[0].policy_index].build(jobs[0].env.env_id)
+    policy = _POLICIES[key]
+    if hasattr(policy, "sample_bounded") and not all(job.deterministic for job in jobs):  # samples itself: one by one
+        return [run_episode(_env_for(job.env), policy, job) for job in jobs]
+    return run_lockstep(_envs_for([job.env for job in jobs]), policy, jobs)
+
+
+def lockstep_groups(jobs: Sequence[EpisodeJob], size: int) -> list[tuple[EpisodeJob, ...]]:
+    """Consecutive runs of at most ``size`` jobs that share environment, benchmark seed, length and policy."""
+    groups: list[list[EpisodeJob]] = []
+    for job in jobs:
+        last = groups[-1][-1] if groups else None
+        same = last is not None and (last.env.env_id, last.env.benchmark_seed, last.env.max_episode_steps, last.policy_index) == (
+            job.env.env_id, job.env.benchmark_seed, job.env.max_episode_steps, job.policy_index)
+        if same and len(groups[-1]) < size:
+            groups[-1].append(job)
+        else:
+            groups.append([job])
+    return [tuple(g) for g in groups]
+
+
 def _init_worker() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
@@ -234,13 +398,26 @@ def default_workers() -> int:
 
 
 def run_jobs(
-    jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec], workers: int | None = None, desc: str = "episodes", progress: bool = True
+    jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec], workers: int | None = None, desc: str = "episodes", progress: bool = True,
+    lockstep: int | None = None,
 ) -> list[Episode]:
-    """Run every job, in parallel when ``workers > 1``; results keep the order of ``jobs``."""
+    """Run every job, in parallel when ``workers > 1``; results keep the order of ``jobs``.
+
+    ``lockstep``: how many episodes of a learned (checkpoint) policy a worker steps side by side
+    (:func:`run_lockstep`); ``None`` means :data:`LOCKSTEP_ENVS` for checkpoint policies and one
+    (:func:`run_episode`, each episode reproducible on its own) for scripted and mixture policies, which are
+    called one observation at a time anyway.
+    """
     from labcore.progress import tqdm
 
     policies = tuple(policies)
     workers = default_workers() if workers is None else max(1, int(workers))
+    if lockstep is None:
+        # not Robosuite: an environment costs about 5 s to build there, more than side-by-side stepping saves
+        batchable = all(policies[job.policy_index].kind == "checkpoint" and not job.env.env_id.startswith("robosuite/") for job in jobs)
+        lockstep = LOCKSTEP_ENVS if batchable else 1
+    if lockstep > 1:
+        return _run_groups(lockstep_groups(jobs, lockstep), policies, workers, desc, progress)
     payload = [(job, policies) for job in jobs]
     if workers == 1 or len(jobs) <= 1:
         _init_worker()
@@ -249,6 +426,29 @@ def run_jobs(
     for spec in {job.env for job in jobs if job.env.env_id.startswith("robosuite/")}:
         _env_for(spec)  # build once here (~5 s); the forked workers inherit it instead of each building their own
     return map_in_workers(_run_job, payload, workers, chunksize=chunksize, desc=desc, progress=progress, initializer=_init_worker)
+
+
+def _run_groups(groups, policies, workers: int, desc: str, progress: bool) -> list[Episode]:
+    """Lockstep groups over workers; one progress step per group, episodes flattened back into job order."""
+    from labcore.progress import tqdm
+
+    payload = [(group, policies) for group in groups]
+    if workers == 1 or len(groups) <= 1:
+        _init_worker()
+        results = [_run_group(p) for p in tqdm(payload, desc=desc, disable=not progress)]
+    else:
+        # whole benchmark seeds per chunk where possible: each worker then builds each goal set (about 1 s) at most once
+        per_seed = max(1, -(-GOALS_PER_SEED // len(groups[0])))
+        chunksize = per_seed if len(groups) >= per_seed * workers else max(1, len(groups) // (2 * workers))
+        largest: dict = {}
+        for group in groups:
+            if group[0].env.env_id.startswith("metaworld/"):
+                key = (group[0].env.env_id, group[0].env.max_episode_steps)
+                largest[key] = max(largest.get(key, group), group, key=len)
+        for group in largest.values():  # built here once per process (~0.13 s each); forked workers inherit them
+            _envs_for([job.env for job in group])
+        results = map_in_workers(_run_group, payload, workers, chunksize=chunksize, desc=desc, progress=progress, initializer=_init_worker)
+    return [episode for group in results for episode in group]
 
 
 def episode_seed(root_seed: int, index: int) -> int:
@@ -343,3 +543,15 @@ def evaluate(
         success_rate=float(successes.mean()), ci95=wilson_interval(int(successes.sum()), len(successes)),
         episodes=len(successes), mean_return=float(np.mean([ep.rewards.sum() for ep in episodes])), successes=successes,
     )
+
+
+def difference_interval(a: dict, b: dict) -> tuple[float, float, float]:
+    """``p_a - p_b`` of two evaluation entries (``success_rate``, Wilson ``ci95``) with Newcombe's 95% interval: ``(d, low, high)``.
+
+    ``low = d - sqrt((p_a - l_a)^2 + (u_b - p_b)^2)``, ``high = d + sqrt((u_a - p_a)^2 + (p_b - l_b)^2)`` (Newcombe 1998, method
+    10). Unlike the normal approximation it does not shrink to a point when both rates are 0 or 1.
+    """
+    pa, pb = a["success_rate"], b["success_rate"]
+    (la, ua), (lb, ub) = a["ci95"], b["ci95"]
+    d = pa - pb
+    return d, d - float(np.hypot(pa - la, ub - pb)), d + float(np.hypot(ua - pa, pb - lb))

@@ -179,7 +179,8 @@ class PreferenceConfig:
     grad_clip: float = 1.0
     """Gradient-norm clip."""
     precision: str = "float32"
-    """Arithmetic of the policy's forward pass: ``float32`` (every committed result), or ``bfloat16`` (:func:`bfloat16_mean`; fast on CPUs with AMX, about 3 significant digits)."""
+    """Arithmetic of the policy's forward pass: ``float32``, or ``bfloat16`` (:func:`bfloat16_mean`; fast on CPUs with AMX, about
+    3 significant digits; the Meta-World DPO pipeline's default, see :attr:`labcore.reproduce.ReproduceScale.precision`)."""
     eval_every: int = 0
     """Evaluate success every this many epochs (0: never)."""
     seed: int = 0
@@ -203,11 +204,17 @@ def bfloat16_mean(policy: GaussianMLPPolicy, obs: torch.Tensor) -> torch.Tensor:
     x86 CPUs). Casting the whole network avoids autocast's conversions around
     each LayerNorm, which autocast keeps in float32.
     """
+    policy._check_obs(obs)
+    return bfloat16_forward(policy.mean_net, obs)
+
+
+def bfloat16_forward(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` with ``net``'s weights and ``x`` cast to bfloat16 for the pass, returned in float32 (gradients reach the
+    float32 weights through the casts)."""
     from torch.func import functional_call
 
-    policy._check_obs(obs)
-    weights = {name: p.to(torch.bfloat16) for name, p in policy.mean_net.named_parameters()}
-    return functional_call(policy.mean_net, weights, (obs.to(torch.bfloat16),)).float()
+    weights = {name: p.to(torch.bfloat16) for name, p in net.named_parameters()}
+    return functional_call(net, weights, (x.to(torch.bfloat16),)).float()
 
 
 def pair_losses(

@@ -101,3 +101,27 @@ def test_robosuite_import_prints_no_machine_path():
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "setup_macros" not in run.stderr + run.stdout and "site-packages" not in run.stderr + run.stdout
+
+
+def test_meta_world_goal_sets_are_kept_on_disk_and_equal_mt1s(tmp_path, monkeypatch):
+    import metaworld
+
+    from labcore.envs import _metaworld_benchmark, goal_cache_dir
+
+    monkeypatch.setenv("LAB_RUNS_DIR", str(tmp_path))
+    _metaworld_benchmark.cache_clear()
+    try:
+        drawn = _metaworld_benchmark("reach-v3", 12)
+        path = goal_cache_dir() / "reach-v3_seed12.pkl"
+        assert path.is_file() and str(path).startswith(str(tmp_path))
+        _metaworld_benchmark.cache_clear()
+        kept = _metaworld_benchmark("reach-v3", 12)
+        expected = metaworld.MT1("reach-v3", seed=12)
+        assert [t.data for t in kept.train_tasks] == [t.data for t in drawn.train_tasks] == [t.data for t in expected.train_tasks]
+        assert kept.train_classes["reach-v3"] is expected.train_classes["reach-v3"]
+        path.write_bytes(b"\x80\x04 truncated")  # a damaged file is drawn again and rewritten, not trusted
+        _metaworld_benchmark.cache_clear()
+        assert [t.data for t in _metaworld_benchmark("reach-v3", 12).train_tasks] == [t.data for t in expected.train_tasks]
+        assert len(__import__("pickle").loads(path.read_bytes())) == 50
+    finally:
+        _metaworld_benchmark.cache_clear()

@@ -250,4 +250,14 @@ def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
         return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
     assert untimed(merged) == untimed(whole), "the same numbers, cell by cell or in one pipeline"
     assert set(merged["timings_s"]) == set(whole["timings_s"])
+    # the precision check retrains DPO and both DPOPs in float32 from this sweep's own reference and pairs
+    from labcore.benchmarks.precision_check import compare
+
+    check = compare("bin-picking-v3", str(tmp_path / "run"), profile="smoke", progress=False)
+    assert set(check["methods"]) == {"dpo", "dpop_outside", "dpop_inside"}
+    for name, row in check["methods"].items():
+        assert row["bfloat16"]["success_rate"] == merged["methods"][name]["success_rate"]
+        assert row["difference"] == row["bfloat16"]["success_rate"] - row["float32"]["success_rate"]
+        assert row["difference_ci95"][0] <= row["difference"] <= row["difference_ci95"][1]
+        assert row["float32"]["episodes"] == row["bfloat16"]["episodes"] == 5
     assert (tmp_path / "run" / "artefacts").is_dir() and len(list((tmp_path / "run" / "artefacts").glob("*/dpo.pt"))) == 1

@@ -77,6 +77,21 @@ def test_reward_model_learns_the_preferences_and_rwr_runs(small_data):
     assert weights[preferred].mean() > weights[~preferred].mean()
 
 
+def test_a_reward_model_fitted_in_bfloat16_matches_float32_and_learns(small_data):
+    from labcore.rlhf import RewardModel
+
+    eps, pairs, data, reference = small_data
+    torch.manual_seed(0)
+    model = RewardModel(data.obs.shape[-1], data.actions.shape[-1])
+    torch.testing.assert_close(model(data.obs[:2], data.actions[:2], "bfloat16"), model(data.obs[:2], data.actions[:2]), atol=0.05, rtol=0.05)
+    with pytest.raises(ValueError, match="precision"):
+        model(data.obs[:2], data.actions[:2], "float16")
+    index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])
+    fitted, history = train_reward_model(data, index, RLHFConfig(reward_epochs=30, batch_size=8, reward_lr=1e-3, precision="bfloat16"), progress=False)
+    assert history[-1]["accuracy"] > 0.9 and history[-1]["loss"] < history[0]["loss"]
+    assert all(p.dtype == torch.float32 for p in fitted.parameters())
+
+
 def test_training_curves_stream_to_rerun(small_data, tmp_path):
     from labcore.viz.rerun_metrics import RerunMetricsLogger, read_scalar_series
 

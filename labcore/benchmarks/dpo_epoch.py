@@ -1,4 +1,4 @@
-"""One epoch of DPO, batched over pairs (labcore) against a per-pair Python loop (the seed code's way).
+"""One epoch of DPO, batched over pairs (labcore) against the course report's per-pair loop.
 
     python -m labcore.benchmarks.dpo_epoch [--pairs 5000] [--episodes 1000] [--steps 150] [--repeats 3] [--out FILE.json]
 
@@ -6,16 +6,18 @@ The pair set has the paper profile's shape (1,000 reference rollouts of 150
 steps, about 5,000 success-versus-failure pairs); the values are random, since
 the cost of an epoch does not depend on them. Both versions do the same
 updates: minibatches of 32 pairs, DPO on per-step-mean log-probabilities, Adam,
-gradient clipping. The loop version keeps episodes as numpy arrays, converts
-each pair's two trajectories to tensors, runs the policy and the frozen
-reference on each side separately and accumulates the loss pair by pair, as the
-seed code did; labcore caches the reference once and evaluates all 64 segments
-of a minibatch in one pass, in float32 (the default, used for every committed
-result) and with the forward pass in bfloat16 (``precision="bfloat16"``,
-:func:`labcore.training.bfloat16_mean`; it pays off on CPUs with AMX tiles).
-All three run in one process with the same allocator settings
-(:func:`labcore.allocator.keep_freed_memory`) and after the same warm-up, and
-are repeated, interleaved; the medians are reported.
+gradient clipping. The baseline is the course report's own training loop
+(:func:`labcore.benchmarks.course_report_code.course_report_dpo_epoch`: a
+Python loop over the pairs of each minibatch, each trajectory copied and
+normalised in numpy, four ``torch.distributions.Normal`` passes with argument
+validation and four ``.item()`` calls per pair, the gradient norm read out per
+minibatch); its per-epoch diagnostics, validation and evaluation are left out,
+which flatters it. labcore caches the reference once and evaluates all 64
+segments of a minibatch in one pass, in float32 and with the forward pass in
+bfloat16 (``precision="bfloat16"``, :func:`labcore.training.bfloat16_mean`; it
+pays off on CPUs with AMX tiles). All run in one process with the same
+allocator settings (:func:`labcore.allocator.keep_freed_memory`) and after the
+same warm-up, and are repeated, interleaved; the medians are reported.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from dataclasses import replace
 
 import torch
 
-from labcore import objectives as obj
 from labcore.allocator import keep_freed_memory
 from labcore.models import GaussianMLPPolicy
 from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
@@ -45,31 +46,31 @@ def make_data(episodes: int, steps: int, pairs: int, seed: int = 0) -> tuple[Epi
     return data, PairIndex(w, l, window, window.clone())
 
 
-def per_pair_loop_epoch(reference: GaussianMLPPolicy, data: EpisodeTensors, pairs: PairIndex, cfg: PreferenceConfig) -> None:
-    """The seed code's pattern: episodes kept as numpy arrays, each pair converted, both policies run per pair."""
+def course_report_pairs(data: EpisodeTensors, pairs: PairIndex) -> list[dict]:
+    """The pair list the course report's ``train_dpo`` iterates over: numpy arrays per trajectory, float64 observations."""
+    obs, actions = data.obs.double().numpy(), data.actions.numpy()
+    return [{"chosen": {"observations": obs[w], "actions": actions[w], "success": True},
+             "rejected": {"observations": obs[l], "actions": actions[l], "success": False}, "label": 1.0}
+            for w, l in zip(pairs.episode_w.tolist(), pairs.episode_l.tolist())]
+
+
+def per_pair_loop_epoch(reference: GaussianMLPPolicy, pair_list: list[dict], cfg: PreferenceConfig) -> None:
+    """One epoch of the course report's own DPO loop (:func:`labcore.benchmarks.course_report_code.course_report_dpo_epoch`)."""
     import copy
 
-    obs_np, act_np = data.obs.numpy(), data.actions.numpy()
-    policy = copy.deepcopy(reference).train()
-    optimiser = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-    order = torch.randperm(len(pairs), generator=torch.Generator().manual_seed(cfg.seed))
-    for k in range(0, len(order), cfg.batch_size):
-        optimiser.zero_grad()
-        batch = order[k:k + cfg.batch_size]
-        total, accuracy = 0.0, 0.0
-        for i in batch.tolist():
-            ew, el = int(pairs.episode_w[i]), int(pairs.episode_l[i])
-            obs_w, act_w = torch.FloatTensor(obs_np[ew]), torch.FloatTensor(act_np[ew])
-            obs_l, act_l = torch.FloatTensor(obs_np[el]), torch.FloatTensor(act_np[el])
-            lw, ll = policy.log_prob(obs_w, act_w).mean(), policy.log_prob(obs_l, act_l).mean()
-            with torch.no_grad():
-                rw, rl = reference.log_prob(obs_w, act_w).mean(), reference.log_prob(obs_l, act_l).mean()
-            loss = obj.dpo_loss(lw, ll, rw, rl, cfg.beta)
-            accuracy += float((lw - rw).item() > (ll - rl).item())
-            total = total + loss
-        (total / len(batch)).backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-        optimiser.step()
+    import numpy as np
+
+    from labcore.benchmarks.course_report_code import CourseReportPolicy, course_report_dpo_epoch
+
+    ref_policy = CourseReportPolicy.from_lab(reference)
+    policy = copy.deepcopy(ref_policy)
+    for p in ref_policy.parameters():
+        p.requires_grad = False
+    policy.log_std.requires_grad = False
+    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr)
+    obs_dim = pair_list[0]["chosen"]["observations"].shape[1]
+    course_report_dpo_epoch(policy, ref_policy, optimizer, list(pair_list), np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32),
+                            beta=cfg.beta, batch_size=cfg.batch_size, rng=np.random.RandomState(cfg.seed))
 
 
 def main() -> None:
@@ -85,11 +86,12 @@ def main() -> None:
     torch.manual_seed(0)
     reference = GaussianMLPPolicy()
     data, pairs = make_data(args.episodes, args.steps, args.pairs)
+    pair_list = course_report_pairs(data, pairs)
     cfg = PreferenceConfig(method="dpo", epochs=1)
     # The first Adam imports torch._dynamo (~1.5 s): pay it before any clock starts, so it flatters neither side.
     torch.optim.Adam(reference.parameters())
     runs = {
-        "loop": lambda: per_pair_loop_epoch(reference, data, pairs, cfg),
+        "loop": lambda: per_pair_loop_epoch(reference, pair_list, cfg),
         "batched": lambda: train_preferences(reference, data, pairs, cfg, progress=False),
         "batched_bf16": lambda: train_preferences(reference, data, pairs, replace(cfg, precision="bfloat16"), progress=False),
     }

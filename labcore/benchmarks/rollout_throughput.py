@@ -1,6 +1,10 @@
-"""Collection and evaluation throughput against a plain loop, and against raw ``mujoco.mj_step``.
+"""Robosuite collection and evaluation throughput against a plain loop, and against raw ``mujoco.mj_step``.
 
-    python -m labcore.benchmarks.rollout_throughput [--env metaworld/bin-picking-v3] [--episodes 100] [--max-steps 150] [--out FILE.json]
+Meta-World's speed is measured by :mod:`labcore.benchmarks.rollout_speed`, against the simulator's own
+``env.step`` and the course report's evaluation loop; this benchmark stays for Robosuite Lift, whose
+environments cost about 5 s to build (notebook 05 reads its result).
+
+    python -m labcore.benchmarks.rollout_throughput [--env robosuite/Lift] [--episodes 100] [--max-steps 150] [--out FILE.json]
 
 Three measurements over the same episodes (same goals, same seeds, same policy):
 
@@ -126,7 +130,7 @@ def measure(env_id: str, episodes: int, noise_std: float, workers: int, max_epis
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="metaworld/bin-picking-v3")
+    parser.add_argument("--env", default="robosuite/Lift")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--noise", type=float, default=0.3)
     parser.add_argument("--workers", type=int, default=default_workers())
