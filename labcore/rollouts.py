@@ -437,7 +437,7 @@ def _run_groups(groups, policies, workers: int, desc: str, progress: bool) -> li
         _init_worker()
         results = [_run_group(p) for p in tqdm(payload, desc=desc, disable=not progress)]
     else:
-        # whole benchmark seeds per chunk where possible: each worker then builds each goal set (about 1 s) at most once
+        # whole benchmark seeds per chunk where possible: each worker then loads each goal set at most once
         per_seed = max(1, -(-GOALS_PER_SEED // len(groups[0])))
         chunksize = per_seed if len(groups) >= per_seed * workers else max(1, len(groups) // (2 * workers))
         largest: dict = {}
