@@ -311,16 +311,21 @@ _ENVS: dict = {}
 _POLICIES: dict = {}
 
 
+def _env_key(spec: EnvSpec) -> tuple:
+    """What distinguishes two cached environments: Robosuite has one task and no goal list (the episode seed places the
+    cube); one Meta-World environment serves every goal and benchmark seed (re-targeted, it runs the same episodes as a
+    fresh one: tested); a dm_control goal seeds the task's sampler when the environment is built."""
+    if spec.env_id.startswith("robosuite/"):
+        return spec.env_id, spec.max_episode_steps
+    return spec.env_id, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None
+
+
 def _env_for(spec: EnvSpec):
-    if spec.env_id.startswith("robosuite/"):  # one task, no goal list: the episode seed places the cube (and building costs ~5 s)
-        key = (spec.env_id, spec.max_episode_steps)
-    else:
-        # one Meta-World environment serves every benchmark seed: re-targeted, it runs the same episodes as a fresh one (tested)
-        key = (spec.env_id, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+    key = _env_key(spec)
     if key not in _ENVS:
         _ENVS[key] = make_env_from_spec(spec)
     env = _ENVS[key]
-    set_goal(env, spec)  # environments are reused across goals: building a Meta-World one costs ~0.7 s
+    set_goal(env, spec)  # building a Meta-World environment costs ~0.13 s, re-targeting it almost nothing
     return env
 
 
@@ -328,8 +333,7 @@ def _envs_for(specs: Sequence[EnvSpec]) -> list:
     """``len(specs)`` distinct environments, one per spec (cached per process like :func:`_env_for`)."""
     envs, used = [], {}
     for spec in specs:
-        # a Meta-World environment re-targeted across benchmark seeds runs the same episodes as a fresh one (tested)
-        key = ("lockstep", spec.env_id, spec.max_episode_steps, spec.goal if spec.env_id.startswith("dmc/") else None)
+        key = ("lockstep", *_env_key(spec))
         pool = _ENVS.setdefault(key, [])
         k = used.get(key, 0)
         if k == len(pool):
@@ -349,20 +353,21 @@ def _policy_key(spec: PolicySpec, env_id: str) -> tuple:
     return spec, env_id
 
 
+def _cached_policy(spec: PolicySpec, env_id: str) -> BehaviourPolicy:
+    key = _policy_key(spec, env_id)
+    if key not in _POLICIES:
+        _POLICIES[key] = spec.build(env_id)
+    return _POLICIES[key]
+
+
 def _run_job(args: tuple[EpisodeJob, tuple[PolicySpec, ...]]) -> Episode:
     job, specs = args
-    key = _policy_key(specs[job.policy_index], job.env.env_id)
-    if key not in _POLICIES:
-        _POLICIES[key] = specs[job.policy_index].build(job.env.env_id)
-    return run_episode(_env_for(job.env), _POLICIES[key], job)
+    return run_episode(_env_for(job.env), _cached_policy(specs[job.policy_index], job.env.env_id), job)
 
 
 def _run_group(args: tuple[tuple[EpisodeJob, ...], tuple[PolicySpec, ...]]) -> list[Episode]:
     jobs, specs = args
-    key = _policy_key(specs[jobs[0].policy_index], jobs[0].env.env_id)
-    if key not in _POLICIES:
-        _POLICIES[key] = specs[jobs[0].policy_index].build(jobs[0].env.env_id)
-    policy = _POLICIES[key]
+    policy = _cached_policy(specs[jobs[0].policy_index], jobs[0].env.env_id)
     if hasattr(policy, "sample_bounded") and not all(job.deterministic for job in jobs):  # samples itself: one by one
         return [run_episode(_env_for(job.env), policy, job) for job in jobs]
     return run_lockstep(_envs_for([job.env for job in jobs]), policy, jobs)
