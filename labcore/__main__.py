@@ -119,12 +119,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         print(f"{result['cells_done']} of {result['cells_planned']} cells done" + (f"; missing: {len(result['missing_cells'])}" if result["missing_cells"] else ""))
         result["total_s"] = sum(r["timings_s"]["train"] + r["timings_s"]["evaluate"] for t in result["tasks"].values() for c in t.values()
                                 for m in c["methods"].values() for r in m["per_seed"])
+    elif args.experiment == "online":
+        from labcore import online_study
+
+        result = online_study.run_study(args.profile, workers=args.workers)
     elif args.experiment == "ppl-metaworld":
         from labcore.ppl_study import run_ppl_study
 
         result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, ppl-metaworld.")
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, ppl-metaworld, online.")
     result["command"] = recorded_command()
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
@@ -155,6 +159,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{result['cells_done']} of {result['cells_planned']} cells done"
               + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
                  + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
+    elif args.study == "online":
+        from labcore import online_study
+        from labcore.sweep import Sweep, run_sweep
+
+        cells = online_study.cells(profile)
+        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc="online")
+        records = Sweep(cells, args.out, args.storage).records()
+        if not report.complete:
+            return 1
+        result = online_study.merge(profile, records)
+        for task, entry in result["tasks"].items():
+            print(f"{task}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in entry["methods"].items()))
     elif args.study in ("metaworld-dpo", "robosuite-dpo"):
         from labcore import dpo_sweep
         from labcore.sweep import Sweep, run_sweep
@@ -177,7 +193,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"{env_id}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in record["methods"].items()))
         result = merged[env_ids[0]] if len(env_ids) == 1 else {"experiment": args.study, "tasks": merged}
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, metaworld-dpo, robosuite-dpo.")
+        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, metaworld-dpo, robosuite-dpo, online.")
     if args.merged:
         result["command"] = recorded_command()
         write_json_atomic(args.merged, result)
@@ -271,9 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("reproduce", help="reproduce an experiment of the source papers and write its result file")
-    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld"],
+    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld", "online"],
                    help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-study: PPL vs CPL on regret labels, resumable by cell (notebook 04); "
-                        "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05)")
+                        "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05); "
+                        "online: PEBBLE vs online PPL / CPL, every run of the profile side by side on the cores (notebook 07)")
     p.add_argument("--task", nargs="+", default=None,
                    help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-metaworld: default, the profile's tasks)")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
@@ -288,9 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run a study's grid of cells here or on a Ray cluster, skipping the cells already done")
-    p.add_argument("study", choices=["ppl-study", "metaworld-dpo", "robosuite-dpo", "check"],
+    p.add_argument("study", choices=["ppl-study", "metaworld-dpo", "robosuite-dpo", "online", "check"],
                    help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); metaworld-dpo / robosuite-dpo: the DPO "
-                        "pipeline of notebooks 03 / 05 (a reference cell, then one cell per method); check: a seconds-long study to try a cluster")
+                        "pipeline of notebooks 03 / 05 (a reference cell, then one cell per method); online: PEBBLE vs online PPL / CPL "
+                        "(notebook 07; one cell per task, method and seed); check: a seconds-long study to try a cluster")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
     p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one)")
     p.add_argument("--storage", default=None,

@@ -232,12 +232,14 @@ def record_comparison(env_id: str, policies: Mapping[str, object], rrd_path: str
 
 
 def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int], window_l: tuple[int, int],
-                policies: Mapping[str, object], rrd_path: str | os.PathLike, label: float = 1.0) -> dict[str, RecordedRollout]:
+                policies: Mapping[str, object], rrd_path: str | os.PathLike, label: float | None = 1.0,
+                sides: tuple[str, str] = ("preferred", "rejected")) -> dict[str, RecordedRollout]:
     """A preference pair's two segments side by side, aligned by step.
 
     ``policies`` (name -> policy or checkpoint), e.g. ``{"current": dpo, "reference": bc}``:
     each gives a ``log_prob/<name>`` series at the behaviour samples. ``label``
-    is the probability that the first segment is preferred (1, 0.5 or 0).
+    is the probability that the first segment is preferred (1, 0.5 or 0), or
+    ``None`` for a query not answered yet (the teacher panel names its sides ``("left", "right")``).
     """
     import rerun as rr
 
@@ -248,12 +250,12 @@ def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int
     env = make_env_from_spec(episode_w.job.env)
     model, _ = mujoco_handles(env)
     loaded = {name: _checked_policy(p) for name, p in policies.items()}
-    sides = {"preferred": (episode_w, window_w), "rejected": (episode_l, window_l)}
+    sides = {sides[0]: (episode_w, window_w), sides[1]: (episode_l, window_l)}
     blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides),
                                           eye=_workspace_eye(env, episode_w.job.seed))
     out = {}
     with rs.recording_file(rrd_path, "preference-pair", blueprint=blueprint) as recording:
-        lines = [f"label: P(preferred segment first) = {label:g}"]
+        lines = ["an unanswered query" if label is None else f"label: P(first segment preferred) = {label:g}"]
         for side, (episode, window) in sides.items():
             rollout = RecordedRollout(episode, resimulate(episode, env))
             logp = {name: log_prob_series(episode, p) for name, p in loaded.items()}

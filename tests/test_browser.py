@@ -228,3 +228,80 @@ def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inl
     red = (scene[..., 0] > 0.3) & (scene[..., 1] < 0.2) & (scene[..., 2] < 0.2)
     print(f"the streamed scene: the Sawyer arm fills {red.mean():.1%} of the viewer")
     assert red.mean() > 0.01, "the rollout's scene did not draw (no arm in view)"
+
+
+PANEL_CELLS = [
+    """import numpy as np
+from labcore.envs import EnvSpec, make_env_from_spec
+from labcore.labels import SegmentPairs
+from labcore.policies import scripted_policy
+from labcore.replay import rollout_with_poses
+from labcore.rollouts import EpisodeJob
+from labcore.teacher_panel import TeacherPanel
+
+env_id = "metaworld/bin-picking-v3"
+episodes = []
+for i in range(3):
+    spec = EnvSpec(env_id, goal=i, benchmark_seed=1000, max_episode_steps=20)
+    episode = rollout_with_poses(make_env_from_spec(spec), scripted_policy(env_id, 0.3), EpisodeJob(spec, seed=i)).episode
+    episode.episode_id = i
+    episodes.append(episode)
+pairs = SegmentPairs(episode=np.array([[0, 1], [1, 2], [2, 0]]), start=np.array([[0, 5], [3, 3], [10, 0]]), length=8,
+                     rewards=np.zeros((3, 2, 8)))
+panel = TeacherPanel(episodes, pairs, "labels.json", env_id)
+display(panel.widget)""",
+]
+
+
+def test_a_student_answers_the_panel_in_jupyterlab_and_every_click_is_saved(browser, jupyterlab):
+    """What a student sees: the panel's two segments in the inline Rerun viewer and its four buttons; clicking them in
+    the browser writes each answer to the labels file at once."""
+    import json
+
+    base, token, root = jupyterlab
+    cells = [{"cell_type": "code", "metadata": {}, "source": c, "outputs": [], "execution_count": None} for c in PANEL_CELLS]
+    (root / "panel.ipynb").write_text(json.dumps({"cells": cells, "metadata": {"kernelspec": {"name": "python3", "display_name": "Python 3",
+                                                                                               "language": "python"}}, "nbformat": 4, "nbformat_minor": 5}))
+    page = browser.new_page(viewport={"width": 1200, "height": 1000})
+    page.set_default_timeout(60_000)
+    problems = []
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    for _ in range(120):
+        try:
+            page.goto(f"{base}/lab/tree/panel.ipynb?token={token}")
+            break
+        except Exception:
+            time.sleep(0.5)
+    page.wait_for_function(KERNEL_CONNECTED, timeout=90_000)
+    page.evaluate("() => { window.jupyterapp.commands.execute('notebook:run-all-cells'); }")
+    left = page.get_by_role("button", name="left is better")
+    try:
+        left.wait_for(timeout=180_000)
+    except Exception:
+        shown = page.eval_on_selector_all(".jp-OutputArea-output", "els => els.map(e => e.innerText).join('\\n')")
+        raise AssertionError(f"no panel buttons; the cell shows: {shown[:3000]!r}; page errors: {problems}") from None
+    page.get_by_text("Query 1 of 3").wait_for(timeout=60_000)
+    page.wait_for_selector(".rerun_notebook canvas", timeout=180_000)  # the two segments' viewer
+    labels = root / "labels.json"
+
+    def answers_after(click) -> list:
+        click()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            answers = json.loads(labels.read_text())["answers"] if labels.exists() else []
+            if answers and sum(a is not None for a in answers) == expected[0]:
+                return answers
+            time.sleep(0.2)
+        return json.loads(labels.read_text())["answers"]
+
+    expected = [1]
+    assert answers_after(left.click) == ["a", None, None]
+    page.get_by_text("Query 2 of 3").wait_for(timeout=60_000)
+    expected = [2]
+    assert answers_after(page.get_by_role("button", name="equally good").click) == ["a", "equal", None]
+    expected = [3]
+    page.get_by_text("Query 3 of 3").wait_for(timeout=60_000)
+    assert answers_after(page.get_by_role("button", name="right is better").click) == ["a", "equal", "b"]
+    page.get_by_text("All 3 queries answered").wait_for(timeout=60_000)
+    page.close()
+    assert problems == []

@@ -1,0 +1,225 @@
+"""Online PPL and online CPL: no critic, no reward model, only the policy and its own labelled segments (notebook 07).
+
+The loop, one round at a time:
+
+1. roll out the current policy ``pi_theta`` (sampling) for ``episodes_per_round``
+   episodes, storing every executed action's exact log-density under the
+   policy that acted, ``log mu_sigma(a_t|s_t)``: an online learner knows its own
+   policy label for free;
+2. cut the episodes into ``segment``-step segments and ask the teacher about
+   ``queries_per_round`` pairs of them (until ``max_feedback``; which pairs: below);
+3. make ``updates_per_round`` gradient steps on minibatches of every answered
+   pair so far, with
+
+   * PPL: ``S(sigma) = sum_t gamma^t alpha [log pi_theta(a_t|s_t) - sum_{k=1..L} gamma^k KL_hat_{t+k}]``,
+     ``KL_hat_t = log mu_sigma(a_t|s_t) - log pi_theta(a_t|s_t)`` (the one-sample
+     estimate at the recorded action, :func:`labcore.objectives.kl_one_sample`),
+     loss :func:`labcore.objectives.ppl_pair_loss`;
+   * CPL: ``S(sigma) = alpha sum_t log pi_theta(a_t|s_t)``;
+
+   both through :func:`labcore.objectives.biased_preference_loss`, ``y softplus(-(S_a - lambda S_b)) + (1 - y)
+   softplus(-(S_b - lambda S_a))``, with CPL's conservative bias ``lambda``.
+
+Choices where the PPL paper is silent, each one field of
+:class:`OnlinePreferenceConfig` so a notebook can flip it. Queries compare
+*twins* (``pairing='twins'``): episodes run in pairs from the same goal and
+initial state, and a query asks about the same slot of two twins. CPL and PPL
+are derived for preferences that follow regret (the summed advantage of the
+actions); the teacher compares returns, and the return of a randomly placed
+segment mostly says when and where it was cut (notebook 04), which twins rule
+out for the first slot and reduce for the later ones. ``pairing='uniform'``
+draws any two segments of the latest round (``query_from='latest'``: they carry
+the labels of the policy now acting) or of all rounds (``'all'``). Every
+answered pair stays in the training set
+(old pairs keep their old labels, which is exactly what the KL term is for);
+both scores share CPL's conservative bias and PPL looks ``lookahead = 1`` step
+ahead, as in notebook 04's study, so that only the score differs; the policy is
+the squashed Gaussian of :mod:`labcore.sac` (state-dependent std, log-std
+bounded), so the label is an exact density of the executed action.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from labcore.labels import Teacher
+from labcore.objectives import biased_preference_loss, kl_one_sample, ppl_pair_loss
+from labcore.online import (GoalEnvironments, LearningCurve, OnlineRun, SegmentStore, episode_seed, evaluate_actor, training_env_kwargs, twin_pairs,
+                            uniform_pairs)
+from labcore.sac import SquashedGaussianActor
+
+ONLINE_METHODS = ("ppl", "cpl")
+
+
+@dataclass(frozen=True)
+class OnlinePreferenceConfig:
+    """One online PPL or CPL run."""
+
+    total_steps: int = 100_000
+    """Environment steps in all."""
+    max_episode_steps: int = 150
+    """Episode length."""
+    episodes_per_round: int = 10
+    """Episodes collected with the current policy before each update."""
+    segment: int = 50
+    """Steps per segment (PEBBLE's queries use 50)."""
+    max_feedback: int = 1400
+    """Teacher queries in all."""
+    queries_per_round: int = 100
+    """Queries asked after each round's collection, while the budget lasts."""
+    pairing: str = "twins"
+    """``twins``: episodes run in pairs from the same goal and initial state, and a query compares the same slot of
+    two twins (so the teacher's return comparison is about the actions, not about when or where a segment was cut);
+    ``uniform``: any two segments (of the round, or of all rounds, see ``query_from``)."""
+    query_from: str = "latest"
+    """``uniform`` pairing only: ``latest`` draws among this round's segments, ``all`` among every segment so far."""
+    updates_per_round: int = 100
+    """Gradient steps after each round."""
+    batch_size: int = 64
+    """Pairs per gradient step."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    alpha: float = 0.1
+    """Temperature of the score (CPL's default)."""
+    gamma: float = 0.99
+    """Discount inside PPL's score and look-ahead."""
+    contrastive_bias: float = 0.5
+    """The conservative bias of both scores (CPL's default; notebook 04's PPL uses it too, so only the score differs)."""
+    lookahead: int = 1
+    """``L``, the KL look-ahead of PPL's score in steps (notebook 04's study uses 1; the segment length uses all of it)."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Actor widths."""
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    """The actor's log-std range."""
+    eval_every: int = 5000
+    """Steps between evaluations (at the end of the round that crosses it)."""
+    eval_episodes: int = 10
+    """Deterministic episodes per evaluation."""
+
+    def __post_init__(self) -> None:
+        if self.pairing not in ("twins", "uniform"):
+            raise ValueError(f"pairing must be 'twins' or 'uniform'; got {self.pairing!r}.")
+        if self.pairing == "twins" and self.episodes_per_round % 2:
+            raise ValueError(f"twin pairing runs episodes in pairs: episodes_per_round must be even; got {self.episodes_per_round}.")
+        if self.query_from not in ("latest", "all"):
+            raise ValueError(f"query_from must be 'latest' or 'all'; got {self.query_from!r}.")
+        if self.segment > self.max_episode_steps:
+            raise ValueError(f"segments ({self.segment} steps) cannot be longer than episodes ({self.max_episode_steps}).")
+        if min(self.episodes_per_round, self.updates_per_round, self.batch_size, self.queries_per_round) < 1:
+            raise ValueError("episodes_per_round, updates_per_round, batch_size and queries_per_round must be at least 1.")
+
+
+def online_pair_loss(method: str, actor: SquashedGaussianActor, segments: dict[str, torch.Tensor], config: OnlinePreferenceConfig) -> torch.Tensor:
+    """The minibatch loss of ``method`` on labelled pairs: ``segments`` holds ``obs_a [B, H, d]``, ``act_a [B, H, A]``,
+    ``label_a [B, H]`` (the behaviour log-densities), the same for ``b``, and ``y [B]`` = ``P(a preferred)``. Returns ``[]``."""
+    logp_a = actor.log_prob(segments["obs_a"], segments["act_a"])
+    logp_b = actor.log_prob(segments["obs_b"], segments["act_b"])
+    if method == "ppl":
+        kl_a, kl_b = kl_one_sample(segments["label_a"], logp_a), kl_one_sample(segments["label_b"], logp_b)
+        loss = ppl_pair_loss(logp_a, logp_b, kl_a, kl_b, segments["y"], config.alpha, config.gamma, config.lookahead, config.contrastive_bias)
+    elif method == "cpl":
+        loss = biased_preference_loss(config.alpha * logp_a.sum(-1), config.alpha * logp_b.sum(-1), segments["y"], config.contrastive_bias)
+    else:
+        raise ValueError(f"online method must be one of {ONLINE_METHODS}; got {method!r}.")
+    return loss.mean()
+
+
+def pair_batch(store: SegmentStore, a: np.ndarray, b: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
+    """The tensors :func:`online_pair_loss` reads, for segments ``a [B]`` and ``b [B]`` of ``store`` and targets ``y [B]``."""
+    def side(index, name):
+        return {f"obs_{name}": torch.from_numpy(np.stack([store.obs[i] for i in index])),
+                f"act_{name}": torch.from_numpy(np.stack([store.actions[i] for i in index])),
+                f"label_{name}": torch.from_numpy(np.stack([store.behaviour_log_prob[i] for i in index]).astype(np.float32))}
+    return side(a, "a") | side(b, "b") | {"y": torch.as_tensor(np.asarray(y), dtype=torch.float32)}
+
+
+def train_on_pairs(method: str, actor: SquashedGaussianActor, optimizer: torch.optim.Optimizer, store: SegmentStore, pairs: np.ndarray,
+                   y: np.ndarray, updates: int, config: OnlinePreferenceConfig, rng: np.random.Generator) -> list[float]:
+    """``updates`` Adam steps of :func:`online_pair_loss` on minibatches (``config.batch_size``, drawn with replacement)
+    of the answered ``pairs [P, 2]`` (indices into ``store``) with targets ``y [P]``. Returns the losses."""
+    if len(pairs) != len(y) or len(pairs) == 0:
+        raise ValueError(f"need one target per pair and at least one pair; got {len(pairs)} pairs and {len(y)} targets.")
+    losses = []
+    for _ in range(updates):
+        pick = rng.integers(0, len(pairs), size=min(config.batch_size, len(pairs)))
+        loss = online_pair_loss(method, actor, pair_batch(store, pairs[pick, 0], pairs[pick, 1], y[pick]), config)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    return losses
+
+
+def collect_episode(envs: GoalEnvironments, actor: SquashedGaussianActor, situation: int, seed: int, rng: np.random.Generator):
+    """One sampled training episode from situation ``situation`` (its goal and reset seed; twins share one):
+    ``(obs [T, d], actions [T, A], rewards [T], log_prob [T], success)``."""
+    kwargs = training_env_kwargs(envs.env_id, situation)
+    obs = envs.reset(kwargs["goal"], kwargs.get("benchmark_seed", 0), seed=episode_seed(seed, "train", situation))
+    states, actions, rewards, log_probs, success = [], [], [], [], False
+    for _ in range(envs.max_episode_steps):
+        action, log_prob = actor.act(obs, rng)
+        states.append(obs)
+        next_obs, reward, terminated, truncated, info = envs.step(action)
+        actions.append(action)
+        rewards.append(float(reward))
+        log_probs.append(log_prob)
+        success = success or bool(info.get("success", False))
+        obs = np.asarray(next_obs, dtype=np.float64)
+        if terminated or truncated:
+            break
+    return np.asarray(states), np.asarray(actions), np.asarray(rewards), np.asarray(log_probs), success
+
+
+def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceConfig, teacher: Teacher, seed: int, progress=None,
+                           on_evaluation=None) -> OnlineRun:
+    """One online ``method`` (``'ppl'`` or ``'cpl'``) run with ``seed``; same return type as :func:`labcore.pebble.run_pebble`."""
+    if method not in ONLINE_METHODS:
+        raise ValueError(f"online method must be one of {ONLINE_METHODS}; got {method!r}.")
+    started = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    envs, eval_envs = GoalEnvironments(env_id, config.max_episode_steps), GoalEnvironments(env_id, config.max_episode_steps)
+    torch.manual_seed(seed)
+    actor = SquashedGaussianActor(envs.observation_size, envs.action_size, config.hidden, config.log_std_bounds)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    store, curve = SegmentStore(config.segment), LearningCurve()
+    pairs, labels = [], []
+    evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
+    curve.add(0, 0, evaluation, time.perf_counter() - started)
+    steps, episode, feedback, updates, round_index, next_eval = 0, 0, 0, 0, 0, config.eval_every
+    while steps < config.total_steps:
+        for _ in range(config.episodes_per_round):
+            situation = episode // 2 if config.pairing == "twins" else episode
+            obs, actions, rewards, log_prob, _ = collect_episode(envs, actor, situation, seed, rng)
+            store.add_episode(obs, actions, rewards, log_prob, round_index, episode)
+            steps += len(actions)
+            episode += 1
+            if progress is not None:
+                progress.update(len(actions))
+        if feedback < config.max_feedback:
+            n = min(config.queries_per_round, config.max_feedback - feedback)
+            if config.pairing == "twins":
+                query = twin_pairs(store, round_index, n, rng)
+            else:
+                query = uniform_pairs(store.indices(config.query_from, round_index), n, rng)
+            rewards = np.stack([[store.true_rewards[i] for i in q] for q in query])
+            y, answered = teacher.label(rewards, rng)
+            pairs.extend(query[answered].tolist())
+            labels.extend(y[answered].tolist())
+            feedback += n
+        if pairs:
+            train_on_pairs(method, actor, optimizer, store, np.asarray(pairs), np.asarray(labels), config.updates_per_round, config, rng)
+            updates += config.updates_per_round
+        round_index += 1
+        if steps >= next_eval or steps >= config.total_steps:
+            evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
+            curve.add(steps, feedback, evaluation, time.perf_counter() - started)
+            while next_eval <= steps:
+                next_eval += config.eval_every
+            if on_evaluation is not None:
+                on_evaluation(curve)
+    return OnlineRun(method, env_id, seed, asdict(config), curve, feedback, round(time.perf_counter() - started, 1), updates,
+                     {"answered": len(labels), "segments": len(store)}, evaluation.successes, actor)

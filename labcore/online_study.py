@@ -1,0 +1,216 @@
+"""The online study of notebook 07: PEBBLE, online PPL and online CPL at equal feedback budgets, several seeds.
+
+Each (task, method, seed) is one independent run (:class:`OnlineJob`); the
+notebook runs a profile's jobs over the machine's cores
+(:func:`run_online_jobs`), and ``python -m labcore sweep online --profile
+paper`` runs them as sweep cells, one result file per run, resumable
+(:func:`cells`, :func:`merge`). :func:`summarise` turns finished runs into the
+numbers the notebook asserts and the result file keeps: each method's final
+success pooled over seeds and evaluation episodes with a Wilson 95% interval,
+its final true return over seeds, and PPL - PEBBLE with Newcombe's interval.
+
+Costs measured on the 2-core machine (``labcore.benchmarks.online_speed``
+measures them again and prints the ratio): a SAC update dominates PEBBLE (one
+per environment step); online PPL / CPL make ``updates_per_round`` policy
+steps per round instead, so at equal environment steps they cost a fraction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from labcore.labels import Teacher
+from labcore.online_ppl import OnlinePreferenceConfig, run_online_preferences
+from labcore.online import OnlineRun
+from labcore.pebble import PebbleConfig, run_pebble
+from labcore.rollouts import difference_interval, wilson_interval
+from labcore.sac import SACConfig
+
+METHODS = ("pebble", "ppl", "cpl")
+
+
+@dataclass(frozen=True)
+class OnlineScale:
+    """One profile of the online study.
+
+    ``lab`` (one task, three seeds, 12,000 steps and 500 queries per run: PEBBLE asks 50 per session in ten sessions,
+    online PPL / CPL 63 per round in eight rounds of 1,500 steps, the last round the 59 left; ``paper``: 40 sessions of 50, and 15 per round over 134 rounds) narrows PEBBLE's reward networks to 128
+    units and stops each reward fit after 50 passes (B-Pref: 256 and 200), since on two cores the reward fits would
+    otherwise take most of the notebook's time; the SAC learning rates are 3e-4 (B-Pref: 1e-4) in ``lab`` and
+    ``paper`` alike, so that the short runs learn. ``paper`` keeps B-Pref's reward sizes.
+    """
+
+    tasks: tuple[str, ...]
+    """Environment ids."""
+    seeds: tuple[int, ...]
+    """Seeds per (task, method)."""
+    pebble: PebbleConfig
+    """PEBBLE's run (its ``total_steps`` and ``max_feedback`` are the budgets every method gets)."""
+    online: OnlinePreferenceConfig
+    """Online PPL / CPL's run (``total_steps`` and ``max_feedback`` are overwritten by PEBBLE's)."""
+    methods: tuple[str, ...] = METHODS
+    """Which methods run."""
+
+    def config_for(self, method: str):
+        if method == "pebble":
+            return self.pebble
+        return dataclasses.replace(self.online, total_steps=self.pebble.total_steps, max_feedback=self.pebble.max_feedback,
+                                   max_episode_steps=self.pebble.max_episode_steps, eval_every=self.pebble.eval_every,
+                                   eval_episodes=self.pebble.eval_episodes, segment=self.pebble.segment)
+
+
+ONLINE_SCALES = {
+    "smoke": OnlineScale(
+        tasks=("metaworld/reach-v3",), seeds=(0, 1),
+        pebble=PebbleConfig(total_steps=1500, max_episode_steps=150, seed_steps=300, unsup_steps=300, interact_every=200,
+                            max_feedback=100, queries_per_session=25, reward_epochs=20, reset_updates=20, eval_every=750,
+                            eval_episodes=4, sac=SACConfig(hidden=(64, 64), batch_size=64)),
+        online=OnlinePreferenceConfig(episodes_per_round=2, queries_per_round=25, updates_per_round=20, hidden=(64, 64))),
+    "lab": OnlineScale(
+        tasks=("metaworld/reach-v3",), seeds=(0, 1, 2),
+        pebble=PebbleConfig(total_steps=12_000, max_episode_steps=150, seed_steps=1000, unsup_steps=2000, interact_every=900,
+                            max_feedback=500, queries_per_session=50, eval_every=1500, eval_episodes=10, reward_hidden=128,
+                            reward_epochs=50, sac=SACConfig(hidden=(256, 256), batch_size=256, actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4)),
+        online=OnlinePreferenceConfig(episodes_per_round=10, queries_per_round=63, updates_per_round=200)),
+    "paper": OnlineScale(
+        tasks=("metaworld/reach-v3", "metaworld/drawer-close-v3", "dmc/point_mass-easy"), seeds=(0, 1, 2),
+        pebble=PebbleConfig(total_steps=200_000, max_episode_steps=150, seed_steps=1000, unsup_steps=9000, interact_every=4750,
+                            max_feedback=2000, queries_per_session=50, eval_every=10_000, eval_episodes=20,
+                            sac=SACConfig(hidden=(256, 256), batch_size=256, actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4)),
+        online=OnlinePreferenceConfig(episodes_per_round=10, queries_per_round=15, updates_per_round=200)),
+}
+
+
+@dataclass(frozen=True)
+class OnlineJob:
+    """One run of the study."""
+
+    method: str
+    env_id: str
+    seed: int
+    config: object
+    teacher: Teacher = Teacher()
+
+
+def jobs_for(scale: OnlineScale, teacher: Teacher = Teacher()) -> list[OnlineJob]:
+    """Every (task, method, seed) of ``scale``."""
+    return [OnlineJob(m, t, s, scale.config_for(m), teacher) for t in scale.tasks for m in scale.methods for s in scale.seeds]
+
+
+def run_online_job(job: OnlineJob, progress=None) -> OnlineRun:
+    """Run one job (PEBBLE, or online PPL / CPL) and keep its final actor on the returned run (``run.actor``)."""
+    if job.method == "pebble":
+        return run_pebble(job.env_id, job.config, job.teacher, job.seed, progress=progress)
+    if job.method in ("ppl", "cpl"):
+        return run_online_preferences(job.method, job.env_id, job.config, job.teacher, job.seed, progress=progress)
+    raise ValueError(f"online method must be one of {METHODS}; got {job.method!r}.")
+
+
+def _one_thread_job(job: OnlineJob) -> OnlineRun:
+    import torch
+
+    torch.set_num_threads(1)  # one run per core: torch's own threads would fight the other worker
+    return run_online_job(job)
+
+
+def run_online_jobs(jobs: list[OnlineJob], workers: int, desc: str = "online runs") -> list[OnlineRun]:
+    """Every job, ``workers`` at a time in forked processes (in order), with a progress bar over runs."""
+    from labcore.parallel import map_in_workers
+
+    if workers <= 1:
+        from labcore.progress import tqdm
+
+        return [run_online_job(j) for j in tqdm(jobs, desc=desc)]
+    return map_in_workers(_one_thread_job, jobs, workers, desc=desc)
+
+
+def summarise(runs: list) -> dict:
+    """``{task: {"methods": {method: entry}, "comparisons": {...}}}`` from runs (:class:`OnlineRun` s or their
+    :meth:`~OnlineRun.to_dict` records, e.g. sweep cells). Each entry: the seeds, their curves, the final
+    evaluation's success pooled over seeds and episodes (``success_rate`` with its Wilson ``ci95``), the mean final and
+    starting true return over seeds, wall seconds and queries per seed. Comparisons: ``ppl_minus_pebble`` and
+    ``ppl_minus_cpl`` in final success, ``(difference, low, high)`` with Newcombe's 95% interval."""
+    out: dict = {}
+    for run in sorted((r if isinstance(r, dict) else r.to_dict() for r in runs), key=lambda r: (r["env_id"], r["method"], r["seed"])):
+        methods = out.setdefault(run["env_id"], {"methods": {}, "comparisons": {}})["methods"]
+        entry = methods.setdefault(run["method"], {"seeds": [], "curves": [], "final_successes": [], "wall_s": [], "queries": []})
+        entry["seeds"].append(run["seed"])
+        entry["curves"].append(run["curve"])
+        entry["final_successes"].extend(bool(x) for x in run["final_successes"])
+        entry["wall_s"].append(run["wall_s"])
+        entry["queries"].append(run["queries"])
+    for task in out.values():
+        for entry in task["methods"].values():
+            k, n = int(np.sum(entry["final_successes"])), len(entry["final_successes"])
+            entry["success_rate"] = k / n
+            entry["ci95"] = wilson_interval(k, n)
+            entry["final_return_mean"] = float(np.mean([c["mean_return"][-1] for c in entry["curves"]]))
+            entry["start_return_mean"] = float(np.mean([c["mean_return"][0] for c in entry["curves"]]))
+        methods = task["methods"]
+        for other in ("pebble", "cpl"):
+            if "ppl" in methods and other in methods:
+                task["comparisons"][f"ppl_minus_{other}"] = difference_interval(methods["ppl"], methods[other])
+    return out
+
+
+def run_study(profile: str, workers: int | None = None, teacher: Teacher = Teacher()) -> dict:
+    """Every run of ``profile`` over ``workers`` processes (default: one per core), summarised (:func:`summarise`):
+    what ``python -m labcore reproduce online`` writes and notebook 07 computes live."""
+    import os
+    import time
+
+    jobs = jobs_for(ONLINE_SCALES[profile], teacher)
+    started = time.perf_counter()
+    runs = run_online_jobs(jobs, workers or min(os.cpu_count() or 1, len(jobs)))
+    return {"experiment": "online-preferences", "profile": profile, "tasks": summarise(runs), "total_s": round(time.perf_counter() - started, 1),
+            "teacher": dataclasses.asdict(teacher)}
+
+
+# The study as sweep cells: ``python -m labcore sweep online --profile paper --out DIR``.
+
+def _config_record(job: OnlineJob) -> dict:
+    return {"method": job.method, "env_id": job.env_id, "seed": job.seed, "config": dataclasses.asdict(job.config),
+            "teacher": dataclasses.asdict(job.teacher)}
+
+
+def _job_from_record(record: dict) -> OnlineJob:
+    config = dict(record["config"])
+    if record["method"] == "pebble":
+        config["sac"] = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["sac"].items()})
+        made = PebbleConfig(**config)
+    else:
+        made = OnlinePreferenceConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+    return OnlineJob(record["method"], record["env_id"], int(record["seed"]), made, Teacher(**record["teacher"]))
+
+
+def online_cell(config: dict, context) -> dict:
+    """One run as a sweep cell: its :meth:`OnlineRun.to_dict` record (the final actor is saved as ``actor.pt`` when
+    the cell has an artefact folder)."""
+    run = run_online_job(_job_from_record(config))
+    if getattr(context, "artefact_dir", None) is not None:
+        from labcore.models import atomic_torch_save
+
+        atomic_torch_save(run.actor.state_dict(), context.artefact_dir / "actor.pt")
+    return run.to_dict()
+
+
+def cells(profile: str, teacher: Teacher = Teacher()) -> list:
+    """The study of ``profile`` as sweep cells, one per (task, method, seed)."""
+    from labcore.sweep import Cell
+
+    return [Cell(f"{j.env_id}/{j.method}/seed{j.seed}", "labcore.online_study:online_cell", _config_record(j), artefacts=True)
+            for j in jobs_for(ONLINE_SCALES[profile], teacher)]
+
+
+def merge(profile: str, records: dict[str, dict]) -> dict:
+    """The study record of finished cells, or a ``ValueError`` naming the missing ones."""
+    expected = [c.key for c in cells(profile)]
+    missing = [k for k in expected if k not in records]
+    if missing:
+        raise ValueError(f"the online study ({profile}) is missing {len(missing)} cells: {', '.join(missing[:6])}"
+                         + (" ..." if len(missing) > 6 else ""))
+    return {"experiment": "online-preferences", "profile": profile, "tasks": summarise([records[k] for k in expected]),
+            "total_s": float(sum(records[k]["wall_s"] for k in expected))}

@@ -1,0 +1,274 @@
+"""Notebook 07's pieces against hand-computed values: SAC's target and losses, PEBBLE's state entropy, reward
+ensemble, disagreement and relabelling, online PPL/CPL's loss, and the runs' reproducibility."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from labcore import sac
+from labcore.labels import Teacher
+from labcore.online import SegmentStore, twin_pairs, uniform_pairs
+from labcore.online_ppl import OnlinePreferenceConfig, online_pair_loss, run_online_preferences
+from labcore.pebble import (PebbleConfig, PreferenceData, RewardEnsemble, RunningStd, disagreement, fit_reward_ensemble,
+                            knn_state_entropy, run_pebble)
+
+
+def test_soft_q_target_hand_value():
+    # r + gamma (1 - d) (min(Q1', Q2') - alpha logp') = 1 + 0.9 * (2 - 0.5 * -1) = 3.25; a terminal step keeps only r
+    y = sac.soft_q_target(torch.tensor([1.0, 1.0]), torch.tensor([0.0, 1.0]), torch.tensor([2.0, 2.0]), torch.tensor([3.0, 3.0]),
+                          torch.tensor([-1.0, -1.0]), 0.5, 0.9)
+    assert y.tolist() == pytest.approx([3.25, 1.0])
+
+
+def test_critic_and_actor_losses_hand_values():
+    q1, q2, target = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 4.0]), torch.tensor([1.0, 1.0])
+    assert sac.critic_loss(q1, q2, target).item() == pytest.approx((0 + 1) / 2 + (1 + 9) / 2)
+    # mean(alpha logp - min(q1, q2)) = ((0.5 * -2 - 0) + (0.5 * -4 - 2)) / 2 = -2.5
+    assert sac.actor_loss(torch.tensor([-2.0, -4.0]), q1, q2, 0.5).item() == pytest.approx(-2.5)
+
+
+def test_temperature_loss_moves_alpha_towards_the_target_entropy():
+    log_alpha = torch.tensor(math.log(0.2), requires_grad=True)
+    log_prob = torch.tensor([1.0, 3.0])  # entropy estimate H = -2, below a target of -1: alpha must rise
+    loss = sac.temperature_loss(log_alpha, log_prob, target_entropy=-1.0)
+    loss.backward()
+    assert loss.item() == pytest.approx(0.2 * (-2.0 + 1.0))
+    assert log_alpha.grad.item() == pytest.approx(0.2 * (-2.0 + 1.0))  # d/dlog_alpha = alpha (H - H_target) < 0: gradient descent raises alpha
+
+
+def test_squashed_log_prob_against_change_of_variables():
+    mu, std, u = np.array([0.3, -1.0]), np.array([0.5, 0.2]), np.array([1.2, -0.4])
+    expected = sum(-0.5 * ((u - mu) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi) - np.log(1 - np.tanh(u) ** 2))
+    got = sac.squashed_log_prob(*(torch.tensor(x, dtype=torch.float64) for x in (u, mu, std)))
+    assert got.item() == pytest.approx(expected, rel=1e-10)
+    # far in the tail tanh(u) rounds to 1 in float64, yet the stable form stays finite
+    assert torch.isfinite(sac.squashed_log_prob(torch.tensor([30.0], dtype=torch.float64), torch.tensor([0.0], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64)))
+
+
+def test_actor_log_prob_of_its_own_samples_matches_the_sample():
+    torch.manual_seed(0)
+    actor = sac.SquashedGaussianActor(3, 2, (16,), (-5.0, 2.0))
+    obs = torch.randn(5, 3)
+    action, log_prob = actor.sample(obs, torch.Generator().manual_seed(1))
+    assert torch.allclose(actor.log_prob(obs, action), log_prob, atol=1e-3)
+    with pytest.raises(ValueError, match="obs_dim = 3"):
+        actor.distribution(torch.zeros(2, 4))
+
+
+def test_sac_update_changes_the_networks_and_keeps_targets_slow():
+    rng = np.random.default_rng(0)
+    buffer = sac.ReplayBuffer(3, 2, 64)
+    for _ in range(64):
+        buffer.add(rng.normal(size=3), rng.uniform(-1, 1, 2), 1.0, 1.0, rng.normal(size=3), False)
+    agent = sac.SACAgent(3, 2, sac.SACConfig(hidden=(16, 16), batch_size=32, target_update_every=1, tau=0.5), seed=0)
+    before = [p.detach().clone() for p in agent.critic_target.parameters()]
+    out = agent.update(buffer.sample(32, rng))
+    assert set(out) == {"critic_loss", "actor_loss", "alpha", "entropy"}
+    after = list(agent.critic_target.parameters())
+    online = list(agent.critic.parameters())
+    # Polyak with tau 0.5: each target weight is halfway between its old value and the updated critic's
+    assert all(torch.allclose(a, 0.5 * b + 0.5 * o) for a, b, o in zip(after, before, online))
+    with pytest.raises(ValueError, match="full"):
+        for _ in range(1):
+            buffer.add(np.zeros(3), np.zeros(2), 0.0, 0.0, np.zeros(3), False)
+
+
+def test_knn_state_entropy_on_a_hand_made_point_set():
+    points = torch.tensor([[0.0], [1.0], [3.0], [6.0]])
+    # nearest other point: 1, 1, 2, 3; second nearest: 3, 2, 3, 5
+    assert knn_state_entropy(points, points, k=1).tolist() == [1.0, 1.0, 2.0, 3.0]
+    assert knn_state_entropy(points, points, k=2).tolist() == [3.0, 2.0, 3.0, 5.0]
+    assert knn_state_entropy(points, points, k=1, chunk=3).tolist() == [1.0, 1.0, 2.0, 3.0]  # chunked the same
+    with pytest.raises(ValueError, match="k must lie"):
+        knn_state_entropy(points, points, k=4)
+
+
+def test_running_std_equals_the_std_of_everything_seen():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3, 2, size=n) for n in (50, 7, 300)]
+    stats = RunningStd()
+    for b in batches:
+        stats.update(torch.tensor(b))
+    everything = np.concatenate(batches)
+    assert stats.mean == pytest.approx(everything.mean(), rel=1e-4)
+    assert stats.std == pytest.approx(everything.std(), rel=1e-4)
+
+
+class _Linear(torch.nn.Module):
+    """A reward member ``r(s, a) = w * s_0`` (for hand-computed disagreement)."""
+
+    def __init__(self, w):
+        super().__init__()
+        self.w = w
+
+    def forward(self, x):
+        return self.w * x[..., :1]
+
+
+def test_disagreement_and_relabelling_hand_values():
+    ensemble = RewardEnsemble(1, 1, members=2, hidden=4)
+    ensemble.members = torch.nn.ModuleList([_Linear(1.0), _Linear(-1.0)])
+    obs_a, obs_b = np.array([[[1.0], [1.0]]]), np.array([[[0.0], [0.0]]])  # segments of 2 steps, s_0 = 1 vs 0
+    acts = np.zeros((1, 2, 1))
+    # member 1: sum r(a) - sum r(b) = 2 -> P = sigmoid(2); member 2: -2 -> sigmoid(-2); std of the two = |sigmoid(2) - 0.5|
+    p = 1 / (1 + math.exp(-2))
+    assert disagreement(ensemble, obs_a, acts, obs_b, acts)[0] == pytest.approx(p - 0.5)
+    assert disagreement(ensemble, obs_a, acts, obs_a, acts)[0] == pytest.approx(0.0)
+    buffer = sac.ReplayBuffer(1, 1, 5)
+    for s in range(5):
+        buffer.add([s], [0.0], -9.0, 0.0, [s], False)
+    ensemble.members = torch.nn.ModuleList([_Linear(1.0), _Linear(3.0)])
+    buffer.relabel(ensemble.mean_reward, chunk=2)
+    assert buffer.reward.tolist() == pytest.approx([2.0 * s for s in range(5)])  # every transition: mean of s and 3 s
+
+
+def test_reward_ensemble_learns_a_hand_made_preference():
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    obs = rng.normal(size=(200, 2, 5, 2))
+    y = (obs[:, 0, :, 0].sum(-1) > obs[:, 1, :, 0].sum(-1)).astype(float)  # the teacher likes a large first coordinate
+    data = PreferenceData()
+    data.extend(obs[:, 0], np.zeros((200, 5, 1)), obs[:, 1], np.zeros((200, 5, 1)), y)
+    ensemble = RewardEnsemble(2, 1, members=2, hidden=32)
+    accuracy = fit_reward_ensemble(ensemble, torch.optim.Adam(ensemble.parameters(), lr=3e-3), data, epochs=100, batch_size=64, rng=rng)
+    assert accuracy > 0.9
+    r = ensemble.mean_reward(np.array([[2.0, 0.0], [-2.0, 0.0]]), np.zeros((2, 1)))
+    assert r[0] > r[1]
+
+
+def test_segment_store_and_query_pairs():
+    store = SegmentStore(length=4)
+    T = 10
+    added = store.add_episode(np.arange(T)[:, None], np.zeros((T, 1)), np.arange(T, dtype=float), -np.ones(T), round_index=3)
+    assert added == 2 and store.true_rewards[1].tolist() == [4, 5, 6, 7]  # the 2-step tail is dropped
+    assert store.indices("latest", 3).tolist() == [0, 1] and store.indices("latest", 4).tolist() == []
+    pairs = uniform_pairs(np.arange(3), 500, np.random.default_rng(0))
+    assert (pairs[:, 0] != pairs[:, 1]).all() and set(np.unique(pairs)) == {0, 1, 2}
+    with pytest.raises(ValueError, match="one entry per step"):
+        store.add_episode(np.zeros((3, 1)), np.zeros((4, 1)), np.zeros(4), np.zeros(4), 0)
+
+
+def test_twin_pairs_compare_the_same_slot_of_twin_episodes():
+    store = SegmentStore(length=2)
+    for episode in range(4):  # twins (0, 1) and (2, 3); three slots each
+        store.add_episode(np.zeros((6, 1)), np.zeros((6, 1)), np.zeros(6), np.zeros(6), round_index=0, episode_index=episode)
+    store.add_episode(np.zeros((6, 1)), np.zeros((6, 1)), np.zeros(6), np.zeros(6), round_index=1, episode_index=4)
+    pairs = twin_pairs(store, 0, 400, np.random.default_rng(0))
+    episode, slot = np.asarray(store.episode), np.asarray(store.slot)
+    assert (episode[pairs[:, 0]] // 2 == episode[pairs[:, 1]] // 2).all() and (episode[pairs[:, 0]] != episode[pairs[:, 1]]).all()
+    assert (slot[pairs[:, 0]] == slot[pairs[:, 1]]).all()
+    assert len({tuple(sorted(p)) for p in pairs.tolist()}) == 6 and 0.3 < (episode[pairs[:, 0]] % 2).mean() < 0.7  # both orders
+    with pytest.raises(ValueError, match="no twin segments"):
+        twin_pairs(store, 1, 5, np.random.default_rng(0))  # round 1 has one episode only
+    with pytest.raises(ValueError, match="must be even"):
+        OnlinePreferenceConfig(episodes_per_round=3)
+
+
+def test_twin_episodes_start_in_the_same_state():
+    from labcore.online import GoalEnvironments
+    from labcore.online_ppl import collect_episode
+
+    envs = GoalEnvironments("metaworld/reach-v3", 20)
+    torch.manual_seed(0)
+    actor = sac.SquashedGaussianActor(envs.observation_size, envs.action_size, (16,), (-5.0, 2.0))
+    rng = np.random.default_rng(0)
+    first, twin, other = (collect_episode(envs, actor, situation, 0, rng) for situation in (3, 3, 4))
+    assert np.array_equal(first[0][0], twin[0][0]) and not np.array_equal(first[0][0], other[0][0])
+    assert not np.array_equal(first[1], twin[1])  # the twins act with different noise
+
+
+def test_online_ppl_and_cpl_losses_hand_values():
+    torch.manual_seed(0)
+    actor = sac.SquashedGaussianActor(1, 1, (8,), (-5.0, 2.0))
+    cfg = OnlinePreferenceConfig(alpha=0.1, gamma=0.5, contrastive_bias=0.5, lookahead=1, segment=2, max_episode_steps=2)
+    batch = {"obs_a": torch.tensor([[[0.1], [0.2]]]), "act_a": torch.tensor([[[0.3], [-0.2]]]), "label_a": torch.tensor([[-0.5, -0.7]]),
+             "obs_b": torch.tensor([[[0.4], [-0.3]]]), "act_b": torch.tensor([[[0.0], [0.6]]]), "label_b": torch.tensor([[-0.2, -0.9]]),
+             "y": torch.tensor([1.0])}
+    with torch.no_grad():
+        la, lb = actor.log_prob(batch["obs_a"], batch["act_a"])[0].tolist(), actor.log_prob(batch["obs_b"], batch["act_b"])[0].tolist()
+
+    def ppl_score(logp, label):  # sum_t gamma^t alpha (logp_t - sum_{k>=1} gamma^k (label_{t+k} - logp_{t+k})), two steps
+        return 0.1 * ((logp[0] - 0.5 * (label[1] - logp[1])) + 0.5 * logp[1])
+
+    s_a, s_b = ppl_score(la, [-0.5, -0.7]), ppl_score(lb, [-0.2, -0.9])
+    assert online_pair_loss("ppl", actor, batch, cfg).item() == pytest.approx(math.log1p(math.exp(-(s_a - 0.5 * s_b))), rel=1e-5)
+    c_a, c_b = 0.1 * sum(la), 0.1 * sum(lb)
+    assert online_pair_loss("cpl", actor, batch, cfg).item() == pytest.approx(math.log1p(math.exp(-(c_a - 0.5 * c_b))), rel=1e-5)
+    with pytest.raises(ValueError, match="online method"):
+        online_pair_loss("dpo", actor, batch, cfg)
+
+
+TINY_PEBBLE = PebbleConfig(total_steps=260, max_episode_steps=40, seed_steps=60, unsup_steps=60, interact_every=60, max_feedback=30,
+                           queries_per_session=10, segment=10, reward_epochs=3, reset_updates=5, eval_every=130, eval_episodes=1,
+                           sac=sac.SACConfig(hidden=(16, 16), batch_size=16))
+TINY_ONLINE = OnlinePreferenceConfig(total_steps=240, max_episode_steps=40, episodes_per_round=2, segment=10, max_feedback=30,
+                                     queries_per_round=10, updates_per_round=3, batch_size=8, hidden=(16,), eval_every=120, eval_episodes=1)
+
+
+def test_pebble_run_is_reproducible_and_spends_its_budget():
+    runs = [run_pebble("dmc/point_mass-easy", TINY_PEBBLE, Teacher(), seed=3) for _ in range(2)]
+    assert runs[0].curve.to_dict() | {"wall_s": 0} == runs[1].curve.to_dict() | {"wall_s": 0}
+    assert runs[0].queries == 30 and runs[0].curve.env_steps == [0, 130, 260]
+    # as B-Pref: one update per step after the random phase except at steps seed_steps and seed_steps + unsup_steps,
+    # plus the reset updates at the second of those
+    assert runs[0].updates == (260 - 60 - 2) + 5
+
+
+@pytest.mark.parametrize("method", ["ppl", "cpl"])
+def test_online_run_is_reproducible(method):
+    runs = [run_online_preferences(method, "dmc/point_mass-easy", TINY_ONLINE, Teacher(), seed=5) for _ in range(2)]
+    strip = [r.curve.to_dict() | {"wall_s": 0} for r in runs]
+    assert strip[0] == strip[1]
+    # rounds of 2 x 40 steps: 3 rounds, 10 queries and 3 updates each; evaluated at the start and after the rounds that cross 120, 240
+    assert runs[0].queries == 30 and runs[0].curve.env_steps == [0, 160, 240] and runs[0].updates == 3 * 3
+
+
+def _record(method, seed, successes, returns=(1.0, 2.0)):
+    return {"method": method, "env_id": "metaworld/reach-v3", "seed": seed, "final_successes": list(successes), "wall_s": 1.0,
+            "queries": 10, "curve": {"env_steps": [0, 10], "queries": [0, 10], "success": [0.0, float(np.mean(successes))],
+                                     "mean_return": list(returns), "wall_s": [0.0, 1.0]}}
+
+
+def test_summary_pools_seeds_and_compares_with_newcombe():
+    from labcore.online_study import summarise
+    from labcore.rollouts import difference_interval, wilson_interval
+
+    records = [_record("ppl", 0, [True, True, False, True]), _record("ppl", 1, [True, False, True, True], (3.0, 6.0)),
+               _record("pebble", 0, [False] * 4), _record("pebble", 1, [True, False, False, False])]
+    out = summarise(records)["metaworld/reach-v3"]
+    ppl = out["methods"]["ppl"]
+    assert ppl["success_rate"] == 6 / 8 and ppl["ci95"] == wilson_interval(6, 8)
+    assert ppl["final_return_mean"] == 4.0 and ppl["start_return_mean"] == 2.0 and ppl["seeds"] == [0, 1]
+    assert out["comparisons"]["ppl_minus_pebble"] == difference_interval(ppl, out["methods"]["pebble"])
+    assert out["comparisons"]["ppl_minus_pebble"][0] == pytest.approx(6 / 8 - 1 / 8)
+
+
+def test_study_cells_round_trip_and_merge_names_missing_cells():
+    from labcore.online_study import ONLINE_SCALES, _config_record, _job_from_record, cells, jobs_for, merge
+
+    for job in jobs_for(ONLINE_SCALES["paper"]):
+        assert _job_from_record(_config_record(job)) == job  # a cell rebuilds exactly the run it names
+    grid = cells("smoke")
+    assert len(grid) == 3 * 2 and len({c.key for c in grid}) == 6
+    with pytest.raises(ValueError, match="missing 6 cells"):
+        merge("smoke", {})
+    records = {c.key: _record(c.config["method"], c.config["seed"], [True, False]) for c in grid}
+    merged = merge("smoke", records)
+    assert set(merged["tasks"]["metaworld/reach-v3"]["methods"]) == {"pebble", "ppl", "cpl"} and merged["total_s"] == 6.0
+
+
+def test_segments_of_pairs_cut_the_named_windows():
+    from types import SimpleNamespace
+
+    from labcore.labels import SegmentPairs
+    from labcore.online import segments_of_pairs
+
+    episodes = [SimpleNamespace(observations=np.arange(11.0)[:, None] + 100 * e, actions=np.arange(10.0)[:, None], rewards=np.arange(10.0) + e,
+                                log_prob=-np.arange(10.0)) for e in range(2)]
+    pairs = SegmentPairs(episode=np.array([[0, 1]]), start=np.array([[2, 5]]), length=3, rewards=np.zeros((1, 2, 3)))
+    store, index = segments_of_pairs(episodes, pairs)
+    assert index.tolist() == [[0, 1]]
+    assert store.obs[0][:, 0].tolist() == [2, 3, 4] and store.obs[1][:, 0].tolist() == [105, 106, 107]
+    assert store.true_rewards[1].tolist() == [6, 7, 8] and store.behaviour_log_prob[0].tolist() == [-2, -3, -4]

@@ -1,0 +1,151 @@
+"""The student-as-teacher panel, driven through the widget API: every click saved at once, a restarted panel resumes,
+and the file has the scripted teachers' format."""
+
+import json
+
+import numpy as np
+import pytest
+
+from labcore.envs import EnvSpec, make_env_from_spec
+from labcore.labels import SegmentPairs, Teacher
+from labcore.policies import scripted_policy
+from labcore.replay import rollout_with_poses
+from labcore.rollouts import EpisodeJob
+from labcore.teacher_panel import TeacherPanel, agreement, labels_of, read_labels, scripted_labels
+
+PAIRS = SegmentPairs(episode=np.array([[0, 1], [1, 2], [2, 0], [0, 2]]), start=np.array([[0, 5], [3, 3], [10, 0], [2, 2]]), length=8,
+                     rewards=np.array([[np.full(8, 2.0), np.full(8, 1.0)], [np.full(8, 0.0), np.full(8, 3.0)],
+                                       [np.full(8, 1.0), np.full(8, 1.0)], [np.full(8, 5.0), np.full(8, 4.0)]]))
+
+
+def saved(path):
+    return json.loads(path.read_text())["answers"]
+
+
+def test_clicks_are_saved_one_by_one_and_a_new_panel_resumes(tmp_path):
+    path = tmp_path / "labels.json"
+    panel = TeacherPanel([], PAIRS, path, "metaworld/bin-picking-v3", show_scenes=False)
+    assert saved(path) == [None] * 4 and "Query 1 of 4" in panel.header.value
+    panel.buttons["left"].click()
+    assert saved(path) == ["a", None, None, None]
+    panel.buttons["right"].click()
+    assert saved(path) == ["a", "b", None, None] and "Query 3 of 4" in panel.header.value
+    del panel  # the notebook is closed here
+
+    resumed = TeacherPanel([], PAIRS, path, "metaworld/bin-picking-v3", show_scenes=False)
+    assert resumed.current == 2 and "Query 3 of 4" in resumed.header.value
+    resumed.buttons["equal"].click()
+    resumed.buttons["skip"].click()
+    assert saved(path) == ["a", "b", "equal", "skip"]
+    assert resumed.done and all(b.disabled for b in resumed.buttons.values()) and "All 4 queries answered" in resumed.header.value
+    with pytest.raises(RuntimeError, match="answered already"):
+        resumed.answer("a")
+    index, y = labels_of(read_labels(path))
+    assert index.tolist() == [0, 1, 2] and y.tolist() == [1.0, 0.0, 0.5]  # the skipped query is left out
+    assert not list(tmp_path.glob(".labels.json*"))  # no temporary file left behind
+
+
+def test_the_student_file_has_the_scripted_teachers_format(tmp_path):
+    record = scripted_labels(Teacher(exact_ties="half"), "oracle", "metaworld/bin-picking-v3", PAIRS, np.random.default_rng(0))
+    assert record["answers"] == ["a", "b", "equal", "a"]  # returns 16 > 8, 0 < 24, a tie, 40 > 32
+    path = tmp_path / "student.json"
+    panel = TeacherPanel([], PAIRS, path, "metaworld/bin-picking-v3", show_scenes=False)
+    for button in ("left", "left", "equal", "right"):
+        panel.buttons[button].click()
+    student = read_labels(path)
+    assert set(student) == set(record) and student["queries"] == record["queries"]
+    assert agreement(student, record) == pytest.approx(1 / 3)  # decided by both: queries 0, 1, 3; agree on 0 only
+    index_s, _ = labels_of(student)
+    index_t, y_t = labels_of(record)
+    assert index_t.tolist() == [0, 1, 2, 3] and y_t.tolist() == [1.0, 0.0, 0.5, 1.0]
+    assert index_s.tolist() == [0, 1, 2, 3]
+
+
+def test_damaged_or_foreign_labels_files_are_refused(tmp_path):
+    path = tmp_path / "labels.json"
+    path.write_text('{"format": "labcore.preference_labels/1", "queries": [1], "ans')
+    with pytest.raises(ValueError, match="not valid JSON"):
+        TeacherPanel([], PAIRS, path, "metaworld/bin-picking-v3", show_scenes=False)
+    record = scripted_labels(Teacher(), "oracle", "metaworld/bin-picking-v3", PAIRS, np.random.default_rng(0))
+    record["answers"][0] = "left"
+    path.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="unknown answers"):
+        read_labels(path)
+    other = SegmentPairs(episode=PAIRS.episode[:2], start=PAIRS.start[:2], length=8, rewards=PAIRS.rewards[:2])
+    TeacherPanel([], other, tmp_path / "other.json", "metaworld/bin-picking-v3", show_scenes=False)
+    with pytest.raises(ValueError, match="other queries"):
+        TeacherPanel([], PAIRS, tmp_path / "other.json", "metaworld/bin-picking-v3", show_scenes=False)
+
+
+def test_the_panel_shows_both_segments_in_one_rerun_recording(tmp_path):
+    env_id = "metaworld/bin-picking-v3"
+    policy = scripted_policy(env_id, 0.3)
+    episodes = []
+    for i in range(3):
+        spec = EnvSpec(env_id, goal=i, benchmark_seed=1000, max_episode_steps=20)
+        episode = rollout_with_poses(make_env_from_spec(spec), policy, EpisodeJob(spec, seed=i)).episode
+        episode.episode_id = i
+        episodes.append(episode)
+    panel = TeacherPanel(episodes, PAIRS, tmp_path / "labels.json", env_id, show_scenes=True)
+    import rerun_notebook
+
+    first = panel.scene.children
+    assert len(first) == 1 and isinstance(first[0], rerun_notebook.Viewer)  # the inline Rerun viewer of query 1
+    panel.buttons["left"].click()
+    assert len(panel.scene.children) == 1 and panel.scene.children[0] is not first[0] and saved(tmp_path / "labels.json")[0] == "a"
+
+
+def test_an_online_run_learns_from_the_panels_answers(tmp_path):
+    import torch
+
+    from labcore.online_ppl import OnlinePreferenceConfig
+    from labcore.sac import SquashedGaussianActor
+    from labcore.teacher_panel import PanelOnlineRun
+
+    cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=2, queries_per_round=3, updates_per_round=4,
+                                 batch_size=4, hidden=(16,))
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(39, 4, cfg.hidden, cfg.log_std_bounds)
+    before = [p.detach().clone() for p in actor.parameters()]
+    run = PanelOnlineRun("metaworld/reach-v3", actor, cfg, rounds=2, labels_dir=tmp_path, seed=0, show_scenes=False, eval_episodes=1)
+    assert len(run.evaluations) == 1 and "round 1 of 2" in run.status.value
+    for _ in range(3):
+        run.panel.buttons["left"].click()
+    assert run.round == 1 and len(run.targets) == 3 and (tmp_path / "round0.json").exists()
+    assert not all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))  # the answers moved the policy
+    run.panel.buttons["skip"].click()
+    run.panel.buttons["right"].click()
+    run.panel.buttons["equal"].click()
+    assert run.done and [e[:2] for e in run.evaluations] == [(0, 0), (1, 3), (2, 5)] and "finished" in run.status.value
+    assert read_labels(tmp_path / "round1.json")["answers"] == ["skip", "b", "equal"]
+    # twins: each query compares one slot of two episodes that started in the same state
+    pairs = run._round_pairs
+    assert (pairs.episode[:, 0] // 2 == pairs.episode[:, 1] // 2).all() and (pairs.start[:, 0] == pairs.start[:, 1]).all()
+    first, second = run._episodes[pairs.episode[0, 0]], run._episodes[pairs.episode[0, 1]]
+    assert np.array_equal(first.observations[0], second.observations[0])
+    with pytest.raises(ValueError, match="not a Meta-World task"):
+        PanelOnlineRun("dmc/point_mass-easy", actor, cfg, rounds=1, labels_dir=tmp_path, seed=0, show_scenes=False)
+
+
+def test_a_restarted_online_panel_run_replays_the_answered_rounds(tmp_path):
+    import torch
+
+    from labcore.online_ppl import OnlinePreferenceConfig
+    from labcore.sac import SquashedGaussianActor
+    from labcore.teacher_panel import PanelOnlineRun, click_for
+
+    cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=2, queries_per_round=2, updates_per_round=3,
+                                 batch_size=4, hidden=(16,))
+
+    def fresh():
+        torch.manual_seed(0)
+        return SquashedGaussianActor(39, 4, cfg.hidden, cfg.log_std_bounds)
+
+    first = PanelOnlineRun("metaworld/reach-v3", fresh(), cfg, rounds=2, labels_dir=tmp_path, seed=1, show_scenes=False, eval_episodes=1)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        click_for(first.panel, Teacher(), rng)
+    assert first.round == 1
+    second = PanelOnlineRun("metaworld/reach-v3", fresh(), cfg, rounds=2, labels_dir=tmp_path, seed=1, show_scenes=False, eval_episodes=1)
+    assert second.round == 1 and second.targets == first.targets  # round 0 was learned again from its file
+    assert all(torch.equal(a, b) for a, b in zip(first.actor.parameters(), second.actor.parameters()))
