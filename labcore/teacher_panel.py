@@ -60,6 +60,9 @@ def read_labels(path: str | os.PathLike) -> dict:
     record = read_json_object(path, "delete it to start the labelling again, or restore it from a copy.")
     if record.get("format") != LABELS_FORMAT:
         raise ValueError(f"{path}: not a labels file of format {LABELS_FORMAT!r} (found {record.get('format')!r}).")
+    missing = sorted({"env_id", "teacher", "length", "queries", "answers"} - set(record))
+    if missing:
+        raise ValueError(f"{path}: a labels file needs the fields {missing}; delete it to start the labelling again.")
     queries, answers = record.get("queries"), record.get("answers")
     if not isinstance(queries, list) or not isinstance(answers, list) or len(queries) != len(answers):
         raise ValueError(f"{path}: 'queries' and 'answers' must be lists of the same length.")
@@ -95,12 +98,11 @@ class TeacherPanel:
                  height: int = 420, on_done=None):
         import ipywidgets as widgets
 
-        self.on_done = on_done
-        """Called with the labels record once the last query is answered (the online run below learns then)."""
+        self.on_done = on_done  # called with the labels record once the last query is answered (PanelOnlineRun learns then)
         self.episodes, self.pairs, self.path, self.show_scenes, self.height = episodes, pairs, Path(labels_path), show_scenes, height
         if self.path.exists():
             self.record = read_labels(self.path)
-            if self.record["queries"] != new_labels_record(env_id, pairs, "student")["queries"]:
+            if self.record["queries"] != new_labels_record(env_id, pairs, "student")["queries"] or self.record["env_id"] != env_id:
                 raise ValueError(f"{self.path} holds answers to other queries; give the panel a new labels file.")
         else:
             self.record = new_labels_record(env_id, pairs, "student")

@@ -268,10 +268,13 @@ def test_a_student_answers_the_panel_in_jupyterlab_and_every_click_is_saved(brow
     page.on("pageerror", lambda e: problems.append(str(e)))
     for _ in range(120):
         try:
-            page.goto(f"{base}/lab/tree/panel.ipynb?token={token}")
+            # a workspace of its own, reset: the server's default workspace still has the other test's notebook open
+            page.goto(f"{base}/lab/workspaces/panel-test/tree/panel.ipynb?token={token}&reset")
             break
         except Exception:
             time.sleep(0.5)
+    page.wait_for_function("() => { const w = window.jupyterapp && window.jupyterapp.shell.currentWidget; "
+                           "return !!w && !!w.context && w.context.path === 'panel.ipynb'; }", timeout=90_000)
     page.wait_for_function(KERNEL_CONNECTED, timeout=90_000)
     page.evaluate("() => { window.jupyterapp.commands.execute('notebook:run-all-cells'); }")
     left = page.get_by_role("button", name="left is better")

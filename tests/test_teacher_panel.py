@@ -71,6 +71,9 @@ def test_damaged_or_foreign_labels_files_are_refused(tmp_path):
     path.write_text(json.dumps(record))
     with pytest.raises(ValueError, match="unknown answers"):
         read_labels(path)
+    path.write_text(json.dumps({"format": "labcore.preference_labels/1", "queries": [], "answers": []}))
+    with pytest.raises(ValueError, match="needs the fields"):
+        read_labels(path)
     other = SegmentPairs(episode=PAIRS.episode[:2], start=PAIRS.start[:2], length=8, rewards=PAIRS.rewards[:2])
     TeacherPanel([], other, tmp_path / "other.json", "metaworld/bin-picking-v3", show_scenes=False)
     with pytest.raises(ValueError, match="other queries"):
