@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from labcore.envs import GOALS_PER_SEED, check_env_id, make_env
+from labcore.envs import GOALS_PER_SEED, EnvSpec, check_env_id, make_env, set_goal
 
 
 def training_env_kwargs(env_id: str, episode: int) -> dict:
@@ -54,11 +54,7 @@ class GoalEnvironments:
 
     def reset(self, goal: int, benchmark_seed: int = 0, seed: int | None = None) -> np.ndarray:
         """Reset onto ``goal`` (Meta-World) or with ``seed`` (dm_control's random initial state); returns the observation."""
-        if self.simulator == "metaworld":
-            from labcore.envs import _metaworld_benchmark
-
-            task = self.env_id.split("/", 1)[1]
-            self._env.unwrapped.set_task(_metaworld_benchmark(task, benchmark_seed).train_tasks[goal])
+        set_goal(self._env, EnvSpec(self.env_id, goal=goal, benchmark_seed=benchmark_seed, max_episode_steps=self.max_episode_steps))
         obs, _ = self._env.reset(seed=seed)
         return np.asarray(obs, dtype=np.float64)
 
