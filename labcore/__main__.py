@@ -164,11 +164,22 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         from labcore.sweep import Sweep, run_sweep
 
         cells = online_study.cells(profile)
-        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc="online")
+        selected = online_study.select_cells(cells, args.task, args.methods, args.training_seeds)
+        report = run_sweep(selected, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc="online",
+                           cell_progress=args.ray is None)  # a bar over each run's steps here; on Ray, the cell bar only
         records = Sweep(cells, args.out, args.storage).records()
         if not report.complete:
             return 1
-        result = online_study.merge(profile, records)
+        missing = [c.key for c in cells if c.key not in records]
+        if missing and not args.partial:
+            print(f"online: {len(records)} of {len(cells)} cells done; {len(missing)} still to run (the same command without "
+                  "--task / --methods / --training-seeds runs them; --partial merges what is done)")
+            return 0 if not args.merged else 1
+        result = online_study.merge(profile, records, partial=args.partial)
+        if not result["complete"]:
+            result["continue_with"] = (f"python -m labcore sweep online --profile {profile} --out {display_path(args.out)}"
+                                       + (f" --merged {display_path(args.merged)}" if args.merged else ""))
+            print(f"online: merged {result['cells_done']} of {result['cells_planned']} cells; to go on: {result['continue_with']}")
         for task, entry in result["tasks"].items():
             print(f"{task}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in entry["methods"].items()))
     elif args.study in ("metaworld-dpo", "robosuite-dpo"):
@@ -317,10 +328,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retries", type=int, default=1, help="attempts after a cell raises or its worker dies")
     p.add_argument("--workers", type=int, default=None, help="rollout processes inside a cell (default: all cores here, 1 on Ray)")
     p.add_argument("--merged", default=None, help="also write the merged study record to this file")
-    p.add_argument("--task", nargs="+", default=None, help="ppl-study: only these tasks; metaworld-dpo: the task(s)")
+    p.add_argument("--task", nargs="+", default=None, help="ppl-study, online: only these tasks now; metaworld-dpo: the task(s)")
     p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now")
-    p.add_argument("--methods", nargs="+", default=None, help="ppl-study: run only these methods' cells now")
-    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
+    p.add_argument("--methods", nargs="+", default=None, help="ppl-study, online: run only these methods' cells now")
+    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study, online: run only these seeds' cells now")
+    p.add_argument("--partial", action="store_true",
+                   help="online: write --merged from the cells done so far, marked incomplete with the missing cells listed")
     p.add_argument("--seed", type=int, default=0, help="metaworld-dpo / robosuite-dpo: the pipeline's seed")
     p.add_argument("--draws", type=int, default=4, help="check: number of draw cells")
     p.set_defaults(func=cmd_sweep)

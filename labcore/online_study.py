@@ -4,7 +4,12 @@ Each (task, method, seed) is one independent run (:class:`OnlineJob`); the
 notebook runs a profile's jobs over the machine's cores
 (:func:`run_online_jobs`), and ``python -m labcore sweep online --profile
 paper`` runs them as sweep cells, one result file per run, resumable
-(:func:`cells`, :func:`merge`). :func:`summarise` turns finished runs into the
+(:func:`cells`, :func:`merge`; :func:`select_cells` runs a part of the grid now
+and ``merge(..., partial=True)`` records the budget reached so far, saying
+what is missing). Learning curves go to Rerun as they are made
+(:func:`curve_to_rerun`): from the notebook's forked workers back to the
+notebook's logger, and from each sweep cell into its own recording.
+:func:`summarise` turns finished runs into the
 numbers the notebook asserts and the result file keeps: each method's final
 success pooled over seeds and evaluation episodes with a Wilson 95% interval,
 its final true return over seeds, and PPL - PEBBLE with Newcombe's interval.
@@ -100,31 +105,88 @@ def jobs_for(scale: OnlineScale, teacher: Teacher = Teacher()) -> list[OnlineJob
     return [OnlineJob(m, t, s, scale.config_for(m), teacher) for t in scale.tasks for m in scale.methods for s in scale.seeds]
 
 
-def run_online_job(job: OnlineJob, progress=None) -> OnlineRun:
-    """Run one job (PEBBLE, or online PPL / CPL) and keep its final actor on the returned run (``run.actor``)."""
+def run_online_job(job: OnlineJob, progress=None, on_evaluation=None) -> OnlineRun:
+    """Run one job (PEBBLE, or online PPL / CPL) and keep its final actor on the returned run (``run.actor``);
+    ``on_evaluation(curve)`` is called after each evaluation (:func:`curve_to_rerun` streams it)."""
     if job.method == "pebble":
-        return run_pebble(job.env_id, job.config, job.teacher, job.seed, progress=progress)
+        return run_pebble(job.env_id, job.config, job.teacher, job.seed, progress=progress, on_evaluation=on_evaluation)
     if job.method in ("ppl", "cpl"):
-        return run_online_preferences(job.method, job.env_id, job.config, job.teacher, job.seed, progress=progress)
+        return run_online_preferences(job.method, job.env_id, job.config, job.teacher, job.seed, progress=progress,
+                                      on_evaluation=on_evaluation)
     raise ValueError(f"online method must be one of {METHODS}; got {job.method!r}.")
+
+
+def curve_to_rerun(logger, prefix: str):
+    """An ``on_evaluation(curve)`` callback that sends each new point of a :class:`~labcore.online.LearningCurve` to
+    ``logger`` (a ``(env_steps, metrics)`` callable such as :class:`~labcore.viz.rerun_metrics.RerunMetricsLogger`,
+    whose "epoch" axis is then the environment step) as ``<prefix>_success``, ``_return`` and ``_queries``; the
+    first call also sends the points made before it (a run evaluates once before its first callback)."""
+    logged = 0
+
+    def log(curve) -> None:
+        nonlocal logged
+        for i in range(logged, len(curve.env_steps)):
+            logger(curve.env_steps[i], {f"{prefix}_success": curve.success[i], f"{prefix}_return": curve.mean_return[i],
+                                        f"{prefix}_queries": curve.queries[i]})
+        logged = len(curve.env_steps)
+    return log
+
+
+def curve_names(jobs: list[OnlineJob]) -> list[str]:
+    """The metric names :func:`run_online_jobs` streams for ``jobs``: ``<method>_seed<seed>_success``, ``_return`` and
+    ``_queries`` per run (pass them as ``names=`` to :class:`~labcore.viz.rerun_metrics.RerunMetricsLogger`)."""
+    return [f"{j.method}_seed{j.seed}_{what}" for j in jobs for what in ("success", "return", "queries")]
+
+
+# Set in the parent before the workers are forked, so that each worker inherits the queue its curves go back by.
+_CURVE_QUEUE = None
 
 
 def _one_thread_job(job: OnlineJob) -> OnlineRun:
     import torch
 
     torch.set_num_threads(1)  # one run per core: torch's own threads would fight the other worker
-    return run_online_job(job)
+    queue = _CURVE_QUEUE
+    send = None if queue is None else curve_to_rerun(lambda steps, metrics: queue.put((steps, metrics)), f"{job.method}_seed{job.seed}")
+    return run_online_job(job, on_evaluation=send)
 
 
-def run_online_jobs(jobs: list[OnlineJob], workers: int, desc: str = "online runs") -> list[OnlineRun]:
-    """Every job, ``workers`` at a time in forked processes (in order), with a progress bar over runs."""
+def run_online_jobs(jobs: list[OnlineJob], workers: int, desc: str = "online runs", curves=None) -> list[OnlineRun]:
+    """Every job, ``workers`` at a time in forked processes (in order), with a progress bar over runs.
+
+    ``curves``: a ``(env_steps, metrics)`` callable, typically a
+    :class:`~labcore.viz.rerun_metrics.RerunMetricsLogger` made with ``names=curve_names(jobs)``, that gets every
+    evaluation of every run as it happens (the workers send the points back; this process logs them, so only it
+    talks to Rerun), so the curves grow in a live viewer while the runs go.
+    """
+    global _CURVE_QUEUE
     from labcore.parallel import map_in_workers
 
     if workers <= 1:
         from labcore.progress import tqdm
 
-        return [run_online_job(j) for j in tqdm(jobs, desc=desc)]
-    return map_in_workers(_one_thread_job, jobs, workers, desc=desc)
+        return [run_online_job(j, on_evaluation=None if curves is None else curve_to_rerun(curves, f"{j.method}_seed{j.seed}"))
+                for j in tqdm(jobs, desc=desc)]
+    if curves is None:
+        return map_in_workers(_one_thread_job, jobs, workers, desc=desc)
+    import multiprocessing
+    import threading
+
+    queue = multiprocessing.get_context("fork").Queue()
+
+    def drain() -> None:
+        for point in iter(queue.get, None):
+            curves(*point)
+
+    reader = threading.Thread(target=drain, name="online-curves", daemon=True)
+    reader.start()
+    _CURVE_QUEUE = queue
+    try:
+        return map_in_workers(_one_thread_job, jobs, workers, desc=desc)
+    finally:
+        _CURVE_QUEUE = None
+        queue.put(None)  # after every worker has ended: the points they sent are all in the queue before it
+        reader.join(timeout=10)  # a worker ended mid-message (an error elsewhere) must not hang the caller
 
 
 def summarise(runs: list) -> dict:
@@ -187,13 +249,35 @@ def _job_from_record(record: dict) -> OnlineJob:
 
 
 def online_cell(config: dict, context) -> dict:
-    """One run as a sweep cell: its :meth:`OnlineRun.to_dict` record (the final actor is saved as ``actor.pt`` when
-    the cell has an artefact folder)."""
-    run = run_online_job(_job_from_record(config))
-    if getattr(context, "artefact_dir", None) is not None:
+    """One run as a sweep cell: its :meth:`OnlineRun.to_dict` record. When the cell has an artefact folder, its
+    learning curve is logged to Rerun there at every evaluation (``curve.rrd``, finalised when the run ends) and its
+    final actor is saved as ``actor.pt``; with the sweep's progress on, a bar over environment steps."""
+    job = _job_from_record(config)
+    artefacts = getattr(context, "artefact_dir", None)
+    logger = bar = None
+    if artefacts is not None:
+        from labcore.viz.rerun_metrics import RerunMetricsLogger
+
+        logger = RerunMetricsLogger(artefacts / "curve.rrd", recording_name=f"online-{job.method}-seed{job.seed}", prefix="online",
+                                    last_epoch=job.config.total_steps)
+    if getattr(context, "progress", False):
+        from labcore.progress import tqdm
+
+        bar = tqdm(total=job.config.total_steps, desc=f"{job.env_id} {job.method} seed {job.seed}", unit="step", mininterval=30)
+    try:
+        run = run_online_job(job, progress=bar, on_evaluation=None if logger is None else curve_to_rerun(logger, job.method))
+    except BaseException:
+        if logger is not None:
+            logger.close(keep=False)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    if logger is not None:
         from labcore.models import atomic_torch_save
 
-        atomic_torch_save(run.actor.state_dict(), context.artefact_dir / "actor.pt")
+        logger.close()
+        atomic_torch_save(run.actor.state_dict(), artefacts / "actor.pt")
     return run.to_dict()
 
 
@@ -205,12 +289,63 @@ def cells(profile: str, teacher: Teacher = Teacher()) -> list:
             for j in jobs_for(ONLINE_SCALES[profile], teacher)]
 
 
-def merge(profile: str, records: dict[str, dict]) -> dict:
-    """The study record of finished cells, or a ``ValueError`` naming the missing ones."""
+def select_cells(all_cells: list, tasks=None, methods=None, seeds=None) -> list:
+    """The cells of ``all_cells`` to run now: those of the given tasks (full ids or names such as ``reach-v3``),
+    methods and seeds (``None``: all). A name that matches no cell is an error, not an empty run."""
+    def wanted(values, value, name):
+        return values is None or value in values or (name == "task" and value.split("/", 1)[-1] in values)
+
+    for name, values, present in (("task", tasks, {c.config["env_id"] for c in all_cells}),
+                                  ("method", methods, {c.config["method"] for c in all_cells}),
+                                  ("seed", seeds, {c.config["seed"] for c in all_cells})):
+        for value in values or ():
+            if value not in present and not (name == "task" and any(p.split("/", 1)[-1] == value for p in present)):
+                raise ValueError(f"the online study has no {name} {value!r}; its {name}s: {', '.join(map(str, sorted(present)))}.")
+    return [c for c in all_cells if wanted(tasks, c.config["env_id"], "task") and wanted(methods, c.config["method"], "method")
+            and wanted(seeds, c.config["seed"], "seed")]
+
+
+def merge(profile: str, records: dict[str, dict], partial: bool = False) -> dict:
+    """The study record of finished cells, or a ``ValueError`` naming the missing ones.
+
+    With ``partial=True`` the record is written from the cells finished so far instead, and says so: ``complete`` is
+    false and ``missing_cells`` lists the rest (the budget reached when a study does not fit in one sitting).
+    """
     expected = [c.key for c in cells(profile)]
     missing = [k for k in expected if k not in records]
-    if missing:
+    if missing and not partial:
         raise ValueError(f"the online study ({profile}) is missing {len(missing)} cells: {', '.join(missing[:6])}"
-                         + (" ..." if len(missing) > 6 else ""))
-    return {"experiment": "online-preferences", "profile": profile, "tasks": summarise([records[k] for k in expected]),
-            "total_s": float(sum(records[k]["wall_s"] for k in expected))}
+                         + (" ..." if len(missing) > 6 else "") + "; finish them (re-run the same sweep) or merge with --partial.")
+    done = [k for k in expected if k in records]
+    if not done:
+        raise ValueError(f"the online study ({profile}) has no finished cell to merge yet.")
+    return {"experiment": "online-preferences", "profile": profile, "complete": not missing, "cells_done": len(done),
+            "cells_planned": len(expected), "missing_cells": missing, "tasks": summarise([records[k] for k in done]),
+            "cell_seconds": {k: float(records[k]["wall_s"]) for k in done},
+            "total_s": float(sum(records[k]["wall_s"] for k in done))}
+
+
+def cell_actor(out, key: str, profile: str = "paper", storage=None):
+    """The final actor of the finished cell ``key`` (e.g. ``"metaworld/reach-v3/ppl/seed0"``) of the sweep in ``out``:
+    a :class:`~labcore.sac.SquashedGaussianActor` rebuilt from the cell's config with its saved ``actor.pt``, ready
+    for :func:`labcore.replay.record_comparison`."""
+    import torch
+
+    from labcore.online import GoalEnvironments
+    from labcore.sac import SquashedGaussianActor
+    from labcore.sweep import Sweep
+
+    grid = cells(profile)
+    sweep = Sweep(grid, out, storage)
+    if key not in sweep.by_key:
+        raise ValueError(f"the online study ({profile}) has no cell {key!r}; e.g. {grid[0].key!r}.")
+    weights = sweep.artefact_dir(sweep.by_key[key]) / "actor.pt"
+    if sweep.record(key) is None or not weights.is_file():
+        raise FileNotFoundError(f"cell {key!r} has no finished result with its actor under {out} ({weights.name} missing); "
+                                f"run: python -m labcore sweep online --profile {profile} --out {out}")
+    job = _job_from_record(sweep.by_key[key].config)
+    shape = job.config.sac if job.method == "pebble" else job.config
+    env = GoalEnvironments(job.env_id, job.config.max_episode_steps)
+    actor = SquashedGaussianActor(env.observation_size, env.action_size, shape.hidden, shape.log_std_bounds)
+    actor.load_state_dict(torch.load(weights, weights_only=True))
+    return actor.eval()

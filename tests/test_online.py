@@ -259,6 +259,45 @@ def test_study_cells_round_trip_and_merge_names_missing_cells():
     assert set(merged["tasks"]["metaworld/reach-v3"]["methods"]) == {"pebble", "ppl", "cpl"} and merged["total_s"] == 6.0
 
 
+def test_partial_merge_says_what_is_missing_and_cells_can_be_selected():
+    from labcore.online_study import cells, merge, select_cells
+
+    grid = cells("smoke")
+    chosen = select_cells(grid, tasks=["reach-v3"], methods=["ppl", "cpl"], seeds=[1])
+    assert [c.key for c in chosen] == ["metaworld/reach-v3/ppl/seed1", "metaworld/reach-v3/cpl/seed1"]
+    assert select_cells(grid, tasks=["metaworld/reach-v3"]) == grid
+    with pytest.raises(ValueError, match="no method 'dpo'"):
+        select_cells(grid, methods=["dpo"])
+    with pytest.raises(ValueError, match="no task 'door-open-v3'"):
+        select_cells(grid, tasks=["door-open-v3"])
+    with pytest.raises(ValueError, match="no finished cell"):
+        merge("smoke", {}, partial=True)
+    records = {c.key: _record(c.config["method"], c.config["seed"], [True, False]) for c in chosen}
+    with pytest.raises(ValueError, match="missing 4 cells"):
+        merge("smoke", records)
+    merged = merge("smoke", records, partial=True)
+    assert merged["complete"] is False and merged["cells_done"] == 2 and merged["cells_planned"] == 6
+    assert set(merged["missing_cells"]) == {c.key for c in grid} - set(records)
+    assert set(merged["tasks"]["metaworld/reach-v3"]["methods"]) == {"ppl", "cpl"}
+    assert merge("smoke", {c.key: _record(c.config["method"], c.config["seed"], [True]) for c in grid})["complete"] is True
+
+
+def test_curve_callback_logs_every_new_point_once():
+    from labcore.online import Evaluation, LearningCurve
+    from labcore.online_study import curve_to_rerun
+
+    calls = []
+    log = curve_to_rerun(lambda step, metrics: calls.append((step, metrics)), "ppl")
+    curve = LearningCurve()
+    for steps in (0, 100):
+        curve.add(steps, steps // 10, Evaluation(success=steps / 200, mean_return=float(steps), successes=()), 0.0)
+    log(curve)   # the first callback also sends the evaluation made before any callback
+    curve.add(200, 20, Evaluation(success=1.0, mean_return=200.0, successes=()), 0.0)
+    log(curve)
+    assert [c[0] for c in calls] == [0, 100, 200]
+    assert calls[1][1] == {"ppl_success": 0.5, "ppl_return": 100.0, "ppl_queries": 10}
+
+
 def test_segments_of_pairs_cut_the_named_windows():
     from types import SimpleNamespace
 
@@ -272,3 +311,56 @@ def test_segments_of_pairs_cut_the_named_windows():
     assert index.tolist() == [[0, 1]]
     assert store.obs[0][:, 0].tolist() == [2, 3, 4] and store.obs[1][:, 0].tolist() == [105, 106, 107]
     assert store.true_rewards[1].tolist() == [6, 7, 8] and store.behaviour_log_prob[0].tolist() == [-2, -3, -4]
+
+
+def test_a_sweep_cell_keeps_its_curve_in_rerun_and_its_final_actor(tmp_path):
+    from labcore.online_study import cell_actor, cells
+    from labcore.sweep import Sweep, run_sweep
+    from labcore.viz.rerun_metrics import read_scalar_series
+
+    cell = next(c for c in cells("smoke") if c.key == "metaworld/reach-v3/ppl/seed0")
+    assert run_sweep([cell], tmp_path, progress=False).complete
+    sweep = Sweep([cell], tmp_path)
+    record = sweep.record(cell.key)
+    logged = read_scalar_series(sweep.artefact_dir(cell) / "curve.rrd")
+    assert logged["online/ppl_success"] == list(zip(record["curve"]["env_steps"], record["curve"]["success"]))
+    assert [q for _, q in logged["online/ppl_queries"]] == record["curve"]["queries"]
+    from labcore.online import GoalEnvironments, evaluate_actor
+    from labcore.online_study import _job_from_record
+
+    job = _job_from_record(cell.config)
+    actor = cell_actor(tmp_path, cell.key, profile="smoke")
+    again = evaluate_actor(GoalEnvironments(job.env_id, job.config.max_episode_steps), actor, job.config.eval_episodes, job.seed)
+    # the saved actor is the run's final one: evaluated again, it gives the run's final evaluation exactly
+    assert list(again.successes) == record["final_successes"] and again.mean_return == record["curve"]["mean_return"][-1]
+    with pytest.raises(FileNotFoundError, match="sweep online"):
+        cell_actor(tmp_path, "metaworld/reach-v3/cpl/seed0", profile="smoke")
+
+
+def test_runs_in_workers_stream_every_evaluation_back_as_it_happens():
+    from labcore.online_study import ONLINE_SCALES, curve_names, jobs_for, run_online_jobs
+
+    jobs = [j for j in jobs_for(ONLINE_SCALES["smoke"]) if j.method in ("ppl", "cpl") and j.seed == 0]
+    received = []
+    runs = run_online_jobs(jobs, workers=2, curves=lambda steps, metrics: received.append((steps, metrics)))
+    assert set(curve_names(jobs)) == {name for _, metrics in received for name in metrics}
+    for run in runs:
+        prefix = f"{run.method}_seed{run.seed}"
+        points = [(steps, m[f"{prefix}_success"], m[f"{prefix}_queries"]) for steps, m in received if f"{prefix}_success" in m]
+        assert points == list(zip(run.curve.env_steps, run.curve.success, run.curve.queries))  # each point once, in order
+
+
+def test_the_online_sweep_command_runs_a_part_and_merges_it_marked_incomplete(tmp_path, capsys):
+    import json
+
+    from labcore.__main__ import main
+
+    part = ["sweep", "online", "--profile", "smoke", "--out", str(tmp_path / "run"), "--methods", "cpl", "--training-seeds", "1"]
+    assert main(part + ["--merged", str(tmp_path / "online.json")]) == 1   # a merge of 1 of 6 cells needs --partial
+    assert "5 still to run" in capsys.readouterr().out and not (tmp_path / "online.json").exists()
+    assert main(part + ["--merged", str(tmp_path / "online.json"), "--partial"]) == 0
+    assert "1 already done (skipped), 0 to run" in capsys.readouterr().out
+    merged = json.loads((tmp_path / "online.json").read_text())
+    assert merged["complete"] is False and merged["cells_done"] == 1 and len(merged["missing_cells"]) == 5
+    assert merged["continue_with"].startswith("python -m labcore sweep online --profile smoke --out ")
+    assert list(merged["tasks"]["metaworld/reach-v3"]["methods"]) == ["cpl"]

@@ -36,3 +36,18 @@ def test_still_frame_grid_writes_a_jpeg(tmp_path):
     assert data[:2] == b"\xff\xd8" and (tmp_path / "grid.jpg").read_bytes() == data
     with pytest.raises(ValueError, match="frames"):
         plots.still_frame_grid({"a": frames["a"][:1]}, [0, 5], "bad", display=False)
+
+
+def test_learning_curves_draw_the_mean_over_seeds_on_each_axis():
+    fig, axes = plt.subplots(1, 3)
+    curve = lambda success, ret: {"env_steps": [0, 10], "queries": [0, 5], "success": success, "mean_return": ret}  # noqa: E731
+    methods = {"ppl": {"curves": [curve([0.0, 0.5], [1.0, 3.0]), curve([0.0, 1.0], [1.0, 5.0])]}}
+    plots.learning_curves(axes, methods, names={"ppl": "online PPL"})
+    steps_line, queries_line, return_line = (ax.lines[0] for ax in axes)
+    assert list(steps_line.get_xdata()) == [0, 10] and list(steps_line.get_ydata()) == [0.0, 0.75]
+    assert list(queries_line.get_xdata()) == [0, 5] and list(return_line.get_ydata()) == [1.0, 4.0]
+    assert axes[0].get_legend().get_texts()[0].get_text() == "online PPL"
+    methods["pebble"] = {"curves": [curve([0.0, 0.0], [0.0, 0.0]), {**curve([0.0], [0.0]), "env_steps": [0]}]}
+    with pytest.raises(ValueError, match="pebble: the seeds were evaluated at different steps"):
+        plots.learning_curves(axes, methods)
+    plt.close(fig)

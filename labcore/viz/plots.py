@@ -1,4 +1,5 @@
-"""The lab's recurring pictures, drawn one way everywhere: method names and colours, success bars, still frames.
+"""The lab's recurring pictures, drawn one way everywhere: method names and colours, success bars, online learning
+curves, still frames.
 
 Notebooks 03-06 all show success rates with Wilson intervals and rows of
 still frames; the helpers live here so that a method has one name and one
@@ -18,7 +19,7 @@ METHOD_NAMES: dict[str, str] = {
     "bc": "BC", "dpo": "DPO", "dpop_outside": "DPOP, outside", "dpop_inside": "DPOP, inside",
     "rlhf_rwr": "RLHF + RWR", "rlhf_ppo": "RLHF + PPO",
     "cpl": "CPL", "cpl_bc": "CPL+BC", "ppl": "PPL", "ppl_bc": "PPL+BC", "ppl_deterministic": "PPL-det.", "piql": "P-IQL",
-    "cpl_return": "CPL (return labels)", "ppl_return": "PPL (return labels)",
+    "cpl_return": "CPL (return labels)", "ppl_return": "PPL (return labels)", "pebble": "PEBBLE",
 }
 """Display name of every method key the lab uses."""
 
@@ -26,7 +27,7 @@ METHOD_COLOURS: dict[str, str] = {
     "bc": "#3d405b", "dpo": "#e07a5f", "dpop_outside": "#81b29a", "dpop_inside": "#52796f",
     "rlhf_rwr": "#f2cc8f", "rlhf_ppo": "#f4a261",
     "cpl": "#e07a5f", "cpl_bc": "#f2cc8f", "ppl": "#81b29a", "ppl_bc": "#2a9d8f", "ppl_deterministic": "#a8dadc",
-    "piql": "#6d597a", "cpl_return": "#f4a9a0", "ppl_return": "#cfe8d5",
+    "piql": "#6d597a", "cpl_return": "#f4a9a0", "ppl_return": "#cfe8d5", "pebble": "#6c757d",
 }
 """Colour of every method key (CPL's family warm, PPL's green, BC dark)."""
 
@@ -54,6 +55,35 @@ def success_bars(ax, methods: Mapping[str, Mapping], title: str = "", order: Seq
     ax.set_ylabel("success (Wilson 95%)")
     if title:
         ax.set_title(title, fontsize=10)
+
+
+def learning_curves(axes, methods: Mapping[str, Mapping], names: Mapping[str, str] | None = None,
+                    colours: Mapping[str, str] | None = None) -> None:
+    """Online learning curves on three axes: success against environment steps, success against teacher queries, true
+    return against environment steps; for each method the mean over seeds with the range (min to max) shaded.
+
+    ``methods[key]["curves"]``: one dict per seed with ``env_steps``, ``queries``, ``success``, ``mean_return`` (the
+    study summaries of :func:`labcore.online_study.summarise`); the seeds of a method share their evaluation steps.
+    """
+    if len(axes) != 3:
+        raise ValueError(f"learning_curves draws on 3 axes; got {len(axes)}.")
+    for key, entry in methods.items():
+        curves = entry["curves"]
+        steps = np.array(curves[0]["env_steps"])
+        if any(list(c["env_steps"]) != list(steps) for c in curves):
+            raise ValueError(f"{key}: the seeds were evaluated at different steps; curves cannot be averaged.")
+        queries = np.array(curves[0]["queries"])
+        success = np.array([c["success"] for c in curves], dtype=float)
+        returns = np.array([c["mean_return"] for c in curves], dtype=float)
+        colour = (colours or {}).get(key, method_colour(key))
+        label = (names or {}).get(key, method_name(key))
+        for ax, x, y in ((axes[0], steps, success), (axes[1], queries, success), (axes[2], steps, returns)):
+            ax.plot(x, y.mean(0), color=colour, label=label)
+            ax.fill_between(x, y.min(0), y.max(0), color=colour, alpha=0.15)
+    axes[0].set(xlabel="environment steps", ylabel="success (mean, range over seeds)", ylim=(-0.03, 1.03))
+    axes[1].set(xlabel="teacher queries", ylim=(-0.03, 1.03))
+    axes[2].set(xlabel="environment steps", ylabel="true return")
+    axes[0].legend(fontsize=8)
 
 
 def still_frame_grid(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[int], title: str,

@@ -29,6 +29,7 @@ METRIC_PLOTS = {
     "returns": ("return", "reward"),
     "loss": ("loss",),
     "actions": ("action",),
+    "teacher queries": ("queries",),
 }
 """Plot title -> substrings of the metric names it shows; a metric matching none gets a plot of its own."""
 
@@ -60,8 +61,10 @@ class RerunMetricsLogger:
     """A ``(epoch, metrics)`` callback that records every finite numeric metric."""
 
     def __init__(self, path: str | os.PathLike, recording_name: str = "training", prefix: str = "train", application_id: str = "labcore-training",
-                 last_epoch: int | None = None, live=None):
-        """``last_epoch``: the number of the run's last epoch (fixes the plots' epoch axis); ``live``: a viewer to stream to.
+                 last_epoch: int | None = None, live=None, names: list[str] | None = None):
+        """``last_epoch``: the number of the run's last epoch (fixes the plots' epoch axis); ``live``: a viewer to stream to;
+        ``names``: every metric that will be logged, when the first call does not carry them all (several runs
+        streaming into one recording): the plots are laid out for all of them from the start.
 
         A viewer keeps one blueprint per application id: training curves and robot scenes have their own
         (``labcore-training`` here, ``labcore-rollouts`` for :func:`labcore.replay.record_rollouts`), so streaming both
@@ -75,6 +78,9 @@ class RerunMetricsLogger:
         self.last_epoch = last_epoch
         self.recording = rs.new_recording(self.path, recording_name, application_id, live=live)
         self._names: list[str] | None = None
+        if names is not None:
+            self._names = list(names)
+            self.recording.send_blueprint(metrics_blueprint(self.prefix, self._names, self.last_epoch))
 
     def __call__(self, epoch: int, metrics: dict) -> None:
         names = [name for name, value in metrics.items()
