@@ -165,6 +165,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
         cells = online_study.cells(profile)
         selected = online_study.select_cells(cells, args.task, args.methods, args.training_seeds)
+        if args.partial and not (args.task or args.methods or args.training_seeds):
+            selected = []  # --partial alone merges what is done and starts nothing (the rest can take hours)
         report = run_sweep(selected, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc="online",
                            cell_progress=args.ray is None)  # a bar over each run's steps here; on Ray, the cell bar only
         records = Sweep(cells, args.out, args.storage).records()
@@ -333,7 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=None, help="ppl-study, online: run only these methods' cells now")
     p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study, online: run only these seeds' cells now")
     p.add_argument("--partial", action="store_true",
-                   help="online: write --merged from the cells done so far, marked incomplete with the missing cells listed")
+                   help="online: write --merged from the cells done so far, marked incomplete with the missing cells listed; "
+                        "runs no cell unless --task / --methods / --training-seeds select some")
     p.add_argument("--seed", type=int, default=0, help="metaworld-dpo / robosuite-dpo: the pipeline's seed")
     p.add_argument("--draws", type=int, default=4, help="check: number of draw cells")
     p.set_defaults(func=cmd_sweep)

@@ -364,3 +364,6 @@ def test_the_online_sweep_command_runs_a_part_and_merges_it_marked_incomplete(tm
     assert merged["complete"] is False and merged["cells_done"] == 1 and len(merged["missing_cells"]) == 5
     assert merged["continue_with"].startswith("python -m labcore sweep online --profile smoke --out ")
     assert list(merged["tasks"]["metaworld/reach-v3"]["methods"]) == ["cpl"]
+    everything = ["sweep", "online", "--profile", "smoke", "--out", str(tmp_path / "run")]
+    assert main(everything + ["--merged", str(tmp_path / "online.json"), "--partial"]) == 0   # merges, starts nothing
+    assert "0 to run" in capsys.readouterr().out and len(list((tmp_path / "run" / "cells").iterdir())) == 1
