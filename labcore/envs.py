@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -352,8 +353,14 @@ def check_env_id(env_id: str) -> tuple[str, str]:
     raise _unknown(env_id, "the prefix is not one of metaworld/, dmc/, robosuite/")
 
 
-def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS) -> gym.Env:
-    """Build the environment ``env_id`` with a fixed goal configuration; see the module docstring."""
+def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS,
+             reset_cache: bool | None = None) -> gym.Env:
+    """Build the environment ``env_id`` with a fixed goal configuration; see the module docstring.
+
+    ``reset_cache``: Meta-World only; restore each goal's remembered reset state instead of simulating it
+    (:mod:`labcore.reset_cache`; the episodes are the same bit for bit, about a fifth cheaper). ``None``: on,
+    unless the environment variable ``LAB_RESET_CACHE`` is ``0``.
+    """
     simulator, name = check_env_id(env_id)
     if max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be at least 1; got {max_episode_steps}.")
@@ -365,7 +372,12 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
         env = benchmark.train_classes[task]()
         env.set_task(benchmark.train_tasks[goal])
         env.max_path_length = max(env.max_path_length, max_episode_steps)
-        return gym.wrappers.TimeLimit(MetaWorldSuccess(env), max_episode_steps=max_episode_steps)
+        from labcore.reset_cache import MetaWorldResetCache
+
+        if reset_cache is None:
+            reset_cache = os.environ.get("LAB_RESET_CACHE", "1") != "0"
+        cached = MetaWorldResetCache(env, folder=goal_cache_dir() / "resets", enabled=reset_cache)
+        return gym.wrappers.TimeLimit(MetaWorldSuccess(cached), max_episode_steps=max_episode_steps)
     if simulator == "robosuite":
         return gym.wrappers.TimeLimit(RobosuiteEnv(name, horizon=max_episode_steps), max_episode_steps=max_episode_steps)
     domain, task = name.split("-", 1)

@@ -40,6 +40,7 @@ from typing import Literal
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 import labcore
 from labcore.atomic import atomic_path
@@ -88,6 +89,24 @@ def layernorm_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequ
         width = h
     layers.append(nn.Linear(width, out_dim))
     return nn.Sequential(*layers)
+
+
+def inference_forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` for a :func:`layernorm_mlp`, calling the layers' functional forms directly.
+
+    The same kernels on the same arguments as ``net(x)``, so the same bits (tested), without a module call per layer:
+    a rollout calls the policy once per step on a handful of rows, where those calls cost as much as the arithmetic.
+    """
+    for layer in net:
+        if type(layer) is nn.Linear:
+            x = F.linear(x, layer.weight, layer.bias)
+        elif type(layer) is nn.LayerNorm:
+            x = F.layer_norm(x, layer.normalized_shape, layer.weight, layer.bias, layer.eps)
+        elif type(layer) is nn.ReLU:
+            x = F.relu(x)
+        else:  # any other layer: its own forward
+            x = layer(x)
+    return x
 
 
 class GaussianMLPPolicy(nn.Module):
@@ -139,11 +158,15 @@ class GaussianMLPPolicy(nn.Module):
         z = (x - mu) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    @torch.no_grad()
     def action_distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Behaviour-policy interface (numpy in, numpy out) used by rollouts (unbounded policies)."""
-        mu = self.mean(torch.from_numpy(np.array(obs, dtype=np.float32)))  # one copy and cast, no tensor-construction path
-        return mu.numpy().astype(np.float64), torch.exp(self.log_std).expand_as(mu).numpy().astype(np.float64)
+        with torch.inference_mode():
+            x = torch.from_numpy(np.array(obs, dtype=np.float32))  # one copy and cast, no tensor-construction path
+            self._check_obs(x)
+            mu = inference_forward(self.mean_net, x)
+            std = torch.exp(self.log_std).numpy().astype(np.float64)
+        mu = mu.numpy().astype(np.float64)
+        return mu, np.broadcast_to(std, mu.shape).copy()
 
     @property
     def policy_id(self) -> str:

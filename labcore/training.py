@@ -320,7 +320,8 @@ def train_preferences(
     with torch.no_grad():  # in chunks of episodes: one pass over everything would need gigabytes of activations
         ref_mean = torch.cat([reference_mean(chunk) for chunk in data.obs.split(64)])
         ref_logp = reference.log_prob_given_mean(ref_mean, data.actions)
-    optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr)
+    # foreach: one multi-tensor update instead of a loop over parameters (bit for bit the same steps, tested)
+    optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=cfg.lr, foreach=True)
     steps_per_epoch = math.ceil(len(pairs) / cfg.batch_size)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(1, cfg.epochs * steps_per_epoch))
     generator = torch.Generator().manual_seed(cfg.seed)

@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.stats import norm
 
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, load_policy, reduce_steps, save_policy
+from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, inference_forward, load_policy, reduce_steps, save_policy
 from labcore.policies import gaussian_log_density, sample_action, scripted_policy
 
 
@@ -146,3 +146,19 @@ def test_lift_controller_lifts_the_cube():
             obs, _, _, truncated, info = env.step(policy.action_distribution(obs)[0])
             lifted |= info["success"]
         assert lifted, f"seed {seed}"
+
+
+def test_inference_forward_gives_the_modules_bits():
+    torch.manual_seed(3)
+    policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=39, act_dim=4, hidden=(256, 256), learn_log_std=True))
+    for rows in (1, 5, 64):
+        obs = np.random.default_rng(rows).standard_normal((rows, 39))
+        with torch.no_grad():
+            expected = policy.mean_net(torch.from_numpy(obs.astype(np.float32)))
+            assert torch.equal(inference_forward(policy.mean_net, torch.from_numpy(obs.astype(np.float32))), expected)
+        mean, std = policy.action_distribution(obs)
+        assert mean.dtype == std.dtype == np.float64 and mean.shape == std.shape == (rows, 4)
+        assert np.array_equal(mean, expected.numpy().astype(np.float64))
+        assert np.array_equal(std, np.broadcast_to(torch.exp(policy.log_std).detach().numpy().astype(np.float64), (rows, 4)))
+        std[0, 0] = -1.0  # the arrays are the caller's own
+        assert policy.action_distribution(obs)[1][0, 0] > 0

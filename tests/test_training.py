@@ -295,3 +295,18 @@ def test_a_custom_loss_drives_the_same_trainer(small_data):
     with pytest.raises(ValueError, match="DPO-family"):
         train_preferences(reference, data, index, PreferenceConfig(method="cpl", epochs=1), progress=False,
                           loss_fn=lambda pw, pl, rw, rl: pw)
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_multi_tensor_adam_takes_the_single_tensor_steps_bit_for_bit(small_data, monkeypatch, precision):
+    eps, pairs, data, reference = small_data
+    index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])
+    cfg = PreferenceConfig(method="dpo", epochs=3, lr=1e-3, batch_size=4, precision=precision)
+    fast = train_preferences(reference, data, index, cfg, progress=False).policy
+    single_tensor = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda params, lr, foreach: single_tensor(params, lr=lr, foreach=False))
+    slow = train_preferences(reference, data, index, cfg, progress=False).policy
+    changed = [not torch.equal(p, q) for p, q in zip(fast.parameters(), reference.parameters())]
+    assert any(changed)  # the steps moved the policy ...
+    for p, q in zip(fast.parameters(), slow.parameters()):
+        assert torch.equal(p, q)  # ... to exactly the same place

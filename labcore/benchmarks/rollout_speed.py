@@ -1,6 +1,6 @@
 """Meta-World collection and evaluation speed against the simulator's own ``env.step`` and the course report's loop.
 
-    python -m labcore.benchmarks.rollout_speed [--env metaworld/bin-picking-v3] [--episodes 100] [--workers 2] [--out FILE.json]
+    python -m labcore.benchmarks.rollout_speed [--env metaworld/bin-picking-v3] [--episodes 100] [--workers 2] [--repeats 3] [--out FILE.json]
 
 All measurements run in one process tree, one after the other, on the same
 episodes (the evaluation protocol's first ``episodes`` goal configurations:
@@ -19,7 +19,9 @@ makes the simulator work as it does in the lab's studies):
    once per step (``torch.FloatTensor(...).unsqueeze(0)``, ``get_action``);
 3. **labcore evaluation** (:func:`labcore.rollouts.evaluate`): 1 worker, then
    ``workers`` workers; deterministic episodes stepped side by side
-   (:data:`labcore.rollouts.LOCKSTEP_ENVS` per worker) with one batched policy call per step;
+   (:data:`labcore.rollouts.LOCKSTEP_ENVS` per worker) with one batched policy call per step,
+   each goal's reset restored from the lab's reset cache (:mod:`labcore.reset_cache`) instead of
+   simulated; once more with the cache switched off (``LAB_RESET_CACHE=0``), every reset simulated;
 4. **labcore collection** (:func:`labcore.rollouts.run_jobs`): the scripted
    expert with Gaussian noise, and the BC policy sampling its Gaussian (the
    rollouts preference pairs are made of), 1 worker and ``workers`` workers.
@@ -27,16 +29,20 @@ makes the simulator work as it does in the lab's studies):
 Every variant starts with no environment and no policy built, so each pays
 for building what it uses. Goal sets are the exception: the lab keeps each
 ``MT1`` goal set on disk once drawn (:func:`labcore.envs._metaworld_benchmark`;
-drawing one costs about 0.65 s), and the benchmark draws them before the
-clocks start, while the course report's loop draws them as its code does. The ratios the lab aims at: one labcore worker at
+drawing one costs about 0.65 s), and so are the reset states (simulated once per goal, on the
+first run on a machine); the benchmark draws both before the clocks start, while the course
+report's loop draws its goals as its code does. The ratios the lab aims at: one labcore worker at
 least 0.8 of the bare ``env.step`` rate, and ``workers`` labcore workers at
 least twice the course report's loop. A last, instrumented one-worker run says
-where the time goes (simulator, policy, the rest).
+where the time goes (simulator steps, resets, policy, the rest).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -45,7 +51,8 @@ import numpy as np
 import torch
 
 from labcore import rollouts
-from labcore.envs import _metaworld_benchmark
+from labcore.envs import _metaworld_benchmark, make_env_from_spec, set_goal
+from labcore.reset_cache import MetaWorldResetCache
 from labcore.benchmarks.course_report_code import CourseReportPolicy, course_report_evaluation
 from labcore.rollouts import PolicySpec, collection_jobs, default_workers, evaluation_jobs, run_jobs
 
@@ -83,6 +90,33 @@ def _fresh_caches() -> None:
     rollouts._ENVS.clear()
     rollouts._POLICIES.clear()
     _metaworld_benchmark.cache_clear()
+    MetaWorldResetCache.forget()  # the files stay, as after any earlier run on this machine
+
+
+def warm_reset_cache(jobs) -> None:
+    """Simulate (once) and keep every goal's reset state of ``jobs`` on disk, as any earlier run on this machine has."""
+    envs: dict = {}
+    for job in jobs:
+        key = (job.env.env_id, job.env.max_episode_steps)
+        if key not in envs:
+            envs[key] = make_env_from_spec(job.env)
+            envs[key].reset()  # an environment's first reset is always simulated
+        set_goal(envs[key], job.env)
+        envs[key].reset()
+
+
+@contextlib.contextmanager
+def reset_cache_off():
+    """Every Meta-World reset simulated, as without :mod:`labcore.reset_cache` (forked workers inherit the switch)."""
+    before = os.environ.get("LAB_RESET_CACHE")
+    os.environ["LAB_RESET_CACHE"] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["LAB_RESET_CACHE"]
+        else:
+            os.environ["LAB_RESET_CACHE"] = before
 
 
 def _timed(fn) -> tuple[float, object]:
@@ -96,7 +130,7 @@ def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
     """One instrumented worker: shares of the wall time in ``env.step``, in the policy, and elsewhere."""
     from labcore.envs import make_env_from_spec
 
-    totals = {"simulator": 0.0, "policy": 0.0}
+    totals = {"simulator": 0.0, "resets": 0.0, "policy": 0.0}
     original_make, original_build = rollouts.make_env_from_spec, PolicySpec.build
 
     def clocked(fn, part: str):
@@ -108,9 +142,19 @@ def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
 
         return counted
 
+    def clocked_reset(fn):
+        def counted(**kwargs):
+            start = time.perf_counter()
+            out = fn(**kwargs)
+            totals["resets"] += time.perf_counter() - start
+            return out
+
+        return counted
+
     def timed_env(spec_):
         env = make_env_from_spec(spec_)
         env.step = clocked(env.step, "simulator")
+        env.reset = clocked_reset(env.reset)
         return env
 
     def timed_policy(self, env_id):
@@ -128,11 +172,11 @@ def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
         rollouts.make_env_from_spec, PolicySpec.build = original_make, original_build
         _fresh_caches()
     shares = {k: v / wall for k, v in totals.items()}
-    shares["everything else (resets, building environments, bookkeeping)"] = 1 - sum(shares.values())
+    shares["everything else (building environments, bookkeeping)"] = 1 - sum(shares.values())
     return shares
 
 
-def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 0) -> dict:
+def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 0, repeats: int = 3) -> dict:
     from labcore.bc import BCConfig, train_bc
     from labcore.models import save_policy
 
@@ -146,38 +190,52 @@ def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 
     eval_jobs = evaluation_jobs(env_id, n_seeds=-(-episodes // 50), n_goals=min(50, episodes))[:episodes]
     for bench in {j.env.benchmark_seed for j in eval_jobs + collection_jobs(env_id, episodes, seed + 1)}:
         _metaworld_benchmark(task, bench)  # the lab's goal-set cache, warm as after any earlier run on this machine
+    warm_reset_cache(eval_jobs + collection_jobs(env_id, episodes, seed + 1))  # and its reset cache, the same
     steps = episodes * eval_jobs[0].env.max_episode_steps
-    rates: dict[str, float] = {}
+    samples: dict[str, list[float]] = {}
 
     def record(name: str, seconds: float, n: int) -> None:
-        rates[name] = n / seconds
-        print(f"  {name:<44} {n / seconds:7.0f} steps/s  ({seconds:5.1f} s)", flush=True)
+        samples.setdefault(name, []).append(n / seconds)
+        print(f"  {name:<52} {n / seconds:7.0f} steps/s  ({seconds:5.1f} s)", flush=True)
 
     # one untimed episode of each kind first: imports and first-call costs belong to no variant
     run_jobs(eval_jobs[:1], [spec], workers=1, progress=False)
     run_jobs(collection_jobs(env_id, 1, seed + 7), [PolicySpec("scripted", noise)], workers=1, progress=False)
-    print(f"{episodes} episodes of {eval_jobs[0].env.max_episode_steps} steps on {env_id}, {workers} workers:", flush=True)
-    seconds, evaluated = _timed(lambda: run_jobs(eval_jobs, [spec], workers=1, progress=False))
-    record("labcore evaluation, 1 worker", seconds, steps)
-    start = time.perf_counter()  # again, with the environments of the first run still built (a study's later evaluations)
-    run_jobs(eval_jobs, [spec], workers=1, progress=False)
-    record("labcore evaluation, 1 worker, environments built", time.perf_counter() - start, steps)
-    bare, bare_episodes = bare_env_step(task, evaluated)
-    rates["bare env.step, 1 core"], rates["bare episodes (reset + env.step), 1 core"] = bare, bare_episodes
-    print(f"  {'bare env.step, 1 core':<44} {bare:7.0f} steps/s  (the simulator's steps alone)", flush=True)
-    print(f"  {'bare episodes (reset + env.step), 1 core':<44} {bare_episodes:7.0f} steps/s  (the simulator's whole episodes)", flush=True)
     report_policy = CourseReportPolicy.from_lab(policy)
     seeds = sorted({j.env.benchmark_seed for j in eval_jobs})
-    seconds, n = _timed(lambda: course_report_evaluation(task, report_policy, min(50, episodes), seeds, eval_jobs[0].env.max_episode_steps))
-    record("course report evaluation loop, 1 process", seconds, n)
-    seconds, _ = _timed(lambda: run_jobs(eval_jobs, [spec], workers=workers, progress=False))
-    record(f"labcore evaluation, {workers} workers", seconds, steps)
-    for name, policy_spec in (("scripted expert", PolicySpec("scripted", noise)), ("BC policy, sampling", spec)):
-        jobs = collection_jobs(env_id, episodes, seed + 1)
-        for w in (1, workers):
-            seconds, _ = _timed(lambda: run_jobs(jobs, [policy_spec], workers=w, progress=False))
-            record(f"labcore collection, {name}, {w} worker{'s' if w > 1 else ''}", seconds, steps)
+    # Interleaved repeats, medians: this shared host's speed drifts by 20-30% within minutes, so a ratio of two
+    # variants measured minutes apart says little; every variant is measured once per repeat.
+    for repeat in range(repeats):
+        print(f"repeat {repeat + 1}/{repeats}: {episodes} episodes of {eval_jobs[0].env.max_episode_steps} steps on {env_id}", flush=True)
+        seconds, evaluated = _timed(lambda: run_jobs(eval_jobs, [spec], workers=1, progress=False))
+        record("labcore evaluation, 1 worker", seconds, steps)
+        start = time.perf_counter()  # again, with the environments of the first run still built (a study's later evaluations)
+        run_jobs(eval_jobs, [spec], workers=1, progress=False)
+        record("labcore evaluation, 1 worker, environments built", time.perf_counter() - start, steps)
+        with reset_cache_off():
+            seconds, _ = _timed(lambda: run_jobs(eval_jobs, [spec], workers=1, progress=False))
+        record("labcore evaluation, 1 worker, reset cache off", seconds, steps)
+        bare, bare_episodes = bare_env_step(task, evaluated)
+        samples.setdefault("bare env.step, 1 core", []).append(bare)
+        samples.setdefault("bare episodes (reset + env.step), 1 core", []).append(bare_episodes)
+        print(f"  {'bare env.step, 1 core':<52} {bare:7.0f} steps/s  (the simulator's steps alone)", flush=True)
+        print(f"  {'bare episodes (reset + env.step), 1 core':<52} {bare_episodes:7.0f} steps/s  (the simulator's whole episodes)", flush=True)
+        seconds, n = _timed(lambda: course_report_evaluation(task, report_policy, min(50, episodes), seeds, eval_jobs[0].env.max_episode_steps))
+        record("course report evaluation loop, 1 process", seconds, n)
+        seconds, _ = _timed(lambda: run_jobs(eval_jobs, [spec], workers=workers, progress=False))
+        record(f"labcore evaluation, {workers} workers", seconds, steps)
+        for name, policy_spec in (("scripted expert", PolicySpec("scripted", noise)), ("BC policy, sampling", spec)):
+            jobs = collection_jobs(env_id, episodes, seed + 1)
+            for w in (1, workers):
+                seconds, _ = _timed(lambda: run_jobs(jobs, [policy_spec], workers=w, progress=False))
+                record(f"labcore collection, {name}, {w} worker{'s' if w > 1 else ''}", seconds, steps)
+    rates = {name: statistics.median(values) for name, values in samples.items()}
+    bare, bare_episodes = rates["bare env.step, 1 core"], rates["bare episodes (reset + env.step), 1 core"]
+    print(f"medians of {repeats} repeats:", flush=True)
+    for name, rate in rates.items():
+        print(f"  {name:<52} {rate:7.0f} steps/s", flush=True)
     one_worker = {"evaluation": rates["labcore evaluation, 1 worker"], "evaluation_environments_built": rates["labcore evaluation, 1 worker, environments built"],
+                  "evaluation_reset_cache_off": rates["labcore evaluation, 1 worker, reset cache off"],
                   "collection_scripted": rates["labcore collection, scripted expert, 1 worker"],
                   "collection_bc": rates["labcore collection, BC policy, sampling, 1 worker"]}
     ratios = {
@@ -195,7 +253,8 @@ def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 
     for mode, parts in shares.items():
         print(f"  {mode}: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in parts.items()), flush=True)
     return {"env_id": env_id, "episodes": episodes, "steps_per_episode": eval_jobs[0].env.max_episode_steps, "workers": workers,
-            "noise_std": noise, "lockstep_envs": rollouts.LOCKSTEP_ENVS, "steps_per_s": rates, "ratios": ratios, "time_shares": shares}
+            "noise_std": noise, "lockstep_envs": rollouts.LOCKSTEP_ENVS, "repeats": repeats, "steps_per_s": rates,
+            "steps_per_s_each_repeat": samples, "ratios": ratios, "time_shares": shares}
 
 
 def main() -> None:
@@ -204,15 +263,17 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--workers", type=int, default=default_workers())
     parser.add_argument("--noise", type=float, default=0.3, help="the scripted expert's action noise during collection")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; medians are reported")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     if not args.env.startswith("metaworld/"):
         parser.error("this benchmark compares against Meta-World code; for robosuite/Lift use labcore.benchmarks.rollout_throughput.")
-    results = measure(args.env, args.episodes, args.workers, args.noise)
+    results = measure(args.env, args.episodes, args.workers, args.noise, repeats=args.repeats)
     if args.out:
         from labcore.atomic import write_json_atomic
 
-        command = f"python -m labcore.benchmarks.rollout_speed --env {args.env} --episodes {args.episodes} --workers {args.workers} --noise {args.noise}"
+        command = (f"python -m labcore.benchmarks.rollout_speed --env {args.env} --episodes {args.episodes} --workers {args.workers} "
+                   f"--noise {args.noise} --repeats {args.repeats}")
         write_json_atomic(args.out, dict(results, command=command + f" --out {args.out}"))
 
 
