@@ -244,6 +244,14 @@ class UniformMixtureScriptedPolicy:
                  np.log1p(-self.epsilon) + squashed_gaussian_log_density(action, mean, std) if self.epsilon < 1 else -np.inf]
         return float(np.logaddexp(*parts))
 
+    def expert_posterior(self, action: np.ndarray, mean: np.ndarray, obs: np.ndarray | None = None) -> float:
+        """``P(expert component | a, s) = (1 - eps) q_E(a | s) / p(a | s)``: how surely the expert, not the distractor,
+        chose the executed action ``a`` (``mean``: the expert component's pre-tanh mean; ``obs`` for ``mislocate``)."""
+        if self.epsilon >= 1:
+            return 0.0
+        expert = np.log1p(-self.epsilon) + squashed_gaussian_log_density(action, mean, np.full_like(mean, self.noise_std))
+        return float(np.exp(expert - self.log_density(action, mean, obs)))
+
     def sample_bounded(self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False) -> "ActionSample":
         mean = self.pre_tanh_mean(obs)
         std = np.full_like(mean, self.noise_std)
@@ -401,6 +409,17 @@ class LiftScripted:
         mean[3:6] = self.rotation_command(obs[self.EEF_QUAT])
         mean[6] = gripper
         return mean, np.full(7, self.noise_std)
+
+
+def mixture_policy_of(policy_id: str) -> UniformMixtureScriptedPolicy:
+    """The mixture policy that recorded an episode, from its ``policy_id`` (``mixture/<task>/eps=E/std=S[/distractor]``)."""
+    parts = policy_id.split("/")
+    try:
+        if parts[0] != "mixture" or len(parts) not in (4, 5) or not parts[2].startswith("eps=") or not parts[3].startswith("std="):
+            raise ValueError
+        return UniformMixtureScriptedPolicy(parts[1], float(parts[2][4:]), float(parts[3][4:]), parts[4] if len(parts) == 5 else "uniform")
+    except ValueError:
+        raise ValueError(f"{policy_id!r} is not a mixture policy's id (mixture/<task>/eps=E/std=S[/distractor]).") from None
 
 
 def mixture_policy(env_id: str, epsilon: float, noise_std: float = 0.1, distractor: str = "uniform") -> UniformMixtureScriptedPolicy:

@@ -150,6 +150,27 @@ def action_quality(episodes: list[Episode], pool: SegmentPool) -> np.ndarray:
     return out
 
 
+def expert_share(episodes: list[Episode], pool: SegmentPool) -> np.ndarray:
+    """The expected share of each segment's steps that the expert component chose, ``[S]``.
+
+    ``mean_t P(expert | a_t, s_t)`` under the exact mixture density of the
+    bounded behaviour policy that recorded the episode
+    (:meth:`labcore.policies.UniformMixtureScriptedPolicy.expert_posterior`).
+    Unlike :func:`action_quality`, it does not grow or shrink with how far a
+    distractor's action happens to fall from the expert's at a given phase of
+    the task (with the ``mislocate`` distractor that distance changes along the
+    episode); a data statistic, never a label.
+    """
+    from labcore.policies import mixture_policy_of
+
+    policies: dict[str, object] = {}
+    per_step = []
+    for e in episodes:
+        policy = policies.setdefault(e.policy_id, mixture_policy_of(e.policy_id))
+        per_step.append(np.array([policy.expert_posterior(a, m, o) for a, m, o in zip(e.actions, e.action_mean, e.observations[:-1])]))
+    return np.array([per_step[e][s:s + pool.length].mean() for e, s in zip(pool.episode, pool.start)])
+
+
 def label_agreement(score: np.ndarray, quality: np.ndarray, rng: np.random.Generator, n: int = 4000) -> float:
     """Share of random strict pairs whose higher-scored segment also has the better action quality."""
     pool_size = len(score)

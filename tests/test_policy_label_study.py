@@ -16,11 +16,12 @@ from labcore.oracle import SimulatorSnapshot, discounted_sum, expert_rollout, or
 from labcore import policy_label_study as study
 from labcore.piql import PIQLConfig, advantage_weights, expectile_loss, train_piql
 from labcore.policies import (
-    UniformMixtureScriptedPolicy, mixture_policy, sample_action, scripted_policy, squashed_gaussian_log_density, uniform_mixture_log_density,
+    UniformMixtureScriptedPolicy, mislocated, mislocation_for, mixture_policy, mixture_policy_of, sample_action, scripted_policy,
+    squashed_gaussian_log_density, uniform_mixture_log_density,
 )
 from labcore.replay import replay_states
 from labcore.rollouts import EpisodeJob, PolicySpec, collection_jobs, run_episode, run_jobs
-from labcore.segment_data import SegmentPool, dense_batch, grid_segments, preference_targets, sparse_comparisons
+from labcore.segment_data import SegmentPool, dense_batch, expert_share, grid_segments, preference_targets, sparse_comparisons
 from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
 from labcore.training import EpisodeTensors
 
@@ -327,3 +328,35 @@ def test_the_difference_interval_is_newcombes_and_stays_open_at_the_ceiling():
     assert (round(d, 4), round(lo, 4), round(hi, 4)) == (0.2, 0.0524, 0.3339)
     d, lo, hi = study.difference_interval(entry(100, 100), entry(100, 100))
     assert d == 0 and lo < 0 < hi, "two perfect scores are within the noise of each other, not exactly equal"
+
+
+def test_expert_posterior_against_hand_computed_mixture_weights():
+    from scipy.stats import norm
+
+    policy = mixture_policy("metaworld/door-open-v3", 0.25)
+    mean, action = np.array([0.3, -0.2, 0.1, 0.0]), np.array([0.25, -0.1, 0.5, -0.9])
+    u = np.arctanh(action)
+    q = np.prod(norm.pdf(u, mean, 0.1) / (1 - action**2))  # the squashed Gaussian's density, by hand
+    assert policy.expert_posterior(action, mean) == pytest.approx(0.75 * q / (0.25 / 16 + 0.75 * q), rel=1e-9)
+    # mislocate: the two components' posteriors sum to one
+    mislocate = mixture_policy("metaworld/door-open-v3", 0.4, 0.1, "mislocate")
+    obs = np.random.default_rng(0).uniform(-0.3, 0.3, 39)
+    expert_mean = mislocate.pre_tanh_mean(obs)
+    act = np.tanh(mislocate.pre_tanh_mean(mislocated(obs, mislocation_for("door-open-v3"))) + 0.05)  # near the distractor's mean
+    other = 0.4 * np.exp(squashed_gaussian_log_density(act, mislocate.pre_tanh_mean(mislocated(obs, mislocation_for("door-open-v3"))), np.full(4, 0.1)))
+    mine = 0.6 * np.exp(squashed_gaussian_log_density(act, expert_mean, np.full(4, 0.1)))
+    assert mislocate.expert_posterior(act, expert_mean, obs) == pytest.approx(mine / (mine + other), rel=1e-9)
+    assert mixture_policy_of(mislocate.policy_id).policy_id == mislocate.policy_id
+    with pytest.raises(ValueError, match="not a mixture policy"):
+        mixture_policy_of("scripted/door-open-v3")
+
+
+def test_expert_share_averages_the_posteriors_over_each_segment(small_study_data):
+    episodes, pool, _ = small_study_data
+    share = expert_share(episodes, pool)
+    policy = mixture_policy_of(episodes[0].policy_id)
+    k = int(np.flatnonzero(pool.episode == 0)[1])
+    e, s = episodes[0], int(pool.start[k])
+    by_hand = np.mean([policy.expert_posterior(e.actions[t], e.action_mean[t], e.observations[t]) for t in range(s, s + pool.length)])
+    assert share.shape == (len(pool),) and np.all((share >= 0) & (share <= 1))
+    assert share[k] == pytest.approx(by_hand, rel=1e-12)
