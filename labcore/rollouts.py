@@ -214,11 +214,16 @@ def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob, on_step: Callable
         else:  # sample_action's Gaussian branch, its log-density left for after the episode
             mean, std = policy.action_distribution(obs)
             mean = np.asarray(mean, dtype=np.float64)
-            std = np.zeros_like(mean) if job.deterministic else np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+            if job.deterministic:
+                std = np.zeros_like(mean)
+            else:
+                std = np.asarray(std, dtype=np.float64)
+                if std.shape != mean.shape:  # broadcast_to costs more than a simulator substep; most policies need none
+                    std = np.broadcast_to(std, mean.shape)
             if not np.isfinite(mean).all():
                 raise FloatingPointError(f"policy {policy.policy_id!r} produced a non-finite action mean {mean}.")
             sampled = mean + std * rng.standard_normal(mean.shape)
-            executed = np.clip(sampled, low, high)
+            executed = np.minimum(np.maximum(sampled, low), high)  # np.clip's result, without its dispatch overhead
         row["sampled_actions"][t], row["actions"][t], row["action_mean"][t], row["action_std"][t] = sampled, executed, mean, std
         obs, reward, terminated, truncated, info = env.step(executed.astype(action_dtype))
         buffers.observations[t + 1] = obs

@@ -119,6 +119,19 @@ def load_function(path: str) -> Callable:
     return getattr(importlib.import_module(module), name)
 
 
+TORCH_THREADS_FIELD = "_labcore_torch_threads"
+"""Where :func:`execute_cell` hands the driver the number of torch threads the cell ran with (kept in ``record["sweep"]``):
+a cell's floating-point results are bit for bit the same only for the same thread count, since torch splits its sums
+over its threads (Ray gives a task one CPU, a run in this process has every core)."""
+
+
+def _torch_threads() -> int | None:
+    import sys
+
+    torch = sys.modules.get("torch")  # a cell that never imported torch trained nothing with it
+    return None if torch is None else int(torch.get_num_threads())
+
+
 def execute_cell(function: str, config: dict, inputs: dict[str, dict], input_dirs: dict[str, str], artefact_dir: str | None,
                  workers: int | None, progress: bool) -> dict:
     """Run one cell (in this process or as a Ray task): artefacts go to a fresh temporary folder renamed on success."""
@@ -136,6 +149,7 @@ def execute_cell(function: str, config: dict, inputs: dict[str, dict], input_dir
         raise
     if not isinstance(result, dict):
         raise TypeError(f"cell function {function} returned {type(result).__name__}, not a dict.")
+    result = dict(result, **{TORCH_THREADS_FIELD: _torch_threads()})
     if tmp is not None:
         final = Path(artefact_dir)
         shutil.rmtree(final, ignore_errors=True)
@@ -222,8 +236,10 @@ class Sweep:
 
     def finish(self, cell: Cell, result: dict, seconds: float, attempts: int) -> dict:
         record = dict(result)
+        threads = record.pop(TORCH_THREADS_FIELD, None)
         record[cell.hash_field] = self.hashes[cell.key]
-        record["sweep"] = {"key": cell.key, "inputs": {k: self.hashes[k] for k in cell.inputs}, "seconds": seconds, "attempts": attempts}
+        record["sweep"] = {"key": cell.key, "inputs": {k: self.hashes[k] for k in cell.inputs}, "seconds": seconds, "attempts": attempts,
+                           "torch_threads": threads}
         write_json_atomic(self.path(cell), record)
         return record
 

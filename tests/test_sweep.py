@@ -55,6 +55,23 @@ def test_a_rerun_skips_finished_cells_and_recomputes_a_truncated_one(tmp_path):
     assert sweep_check.merge(Sweep(cells, tmp_path / "run").records()) == sweep_check.merge(sweep.records())
 
 
+def test_each_cell_file_says_how_many_torch_threads_it_ran_with(tmp_path):
+    import torch
+
+    before = torch.get_num_threads()
+    cells = sweep_check.cells(draws=2, n=10)
+    try:
+        torch.set_num_threads(1)  # floating-point sums split over threads: results are bit for bit only per thread count
+        run_sweep(cells, tmp_path / "run", progress=False)
+    finally:
+        torch.set_num_threads(before)
+    records = Sweep(cells, tmp_path / "run").records()
+    assert len(records) == len(cells)
+    for record in records.values():
+        assert record["sweep"]["torch_threads"] == 1
+        assert not any(k.startswith("_labcore") for k in record)
+
+
 def test_a_failing_cell_is_retried_and_the_others_go_on(tmp_path):
     cells = sweep_check.cells(draws=2, n=20, note_dir=str(tmp_path / "notes"), fail_attempts=1)
     report = run_sweep(cells, tmp_path / "ok", retries=1, progress=False)
