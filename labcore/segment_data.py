@@ -166,7 +166,9 @@ def expert_share(episodes: list[Episode], pool: SegmentPool) -> np.ndarray:
     policies: dict[str, object] = {}
     per_step = []
     for e in episodes:
-        policy = policies.setdefault(e.policy_id, mixture_policy_of(e.policy_id))
+        if e.policy_id not in policies:  # one policy (and scripted expert) per behaviour, not per episode
+            policies[e.policy_id] = mixture_policy_of(e.policy_id)
+        policy = policies[e.policy_id]
         per_step.append(np.array([policy.expert_posterior(a, m, o) for a, m, o in zip(e.actions, e.action_mean, e.observations[:-1])]))
     return np.array([per_step[e][s:s + pool.length].mean() for e, s in zip(pool.episode, pool.start)])
 

@@ -127,26 +127,17 @@ def _timed(fn) -> tuple[float, object]:
 
 
 def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
-    """One instrumented worker: shares of the wall time in ``env.step``, in the policy, and elsewhere."""
+    """One instrumented worker: shares of the wall time in ``env.step``, in ``env.reset``, in the policy, and elsewhere."""
     from labcore.envs import make_env_from_spec
 
     totals = {"simulator": 0.0, "resets": 0.0, "policy": 0.0}
     original_make, original_build = rollouts.make_env_from_spec, PolicySpec.build
 
     def clocked(fn, part: str):
-        def counted(*args):
+        def counted(*args, **kwargs):
             start = time.perf_counter()
-            out = fn(*args)
+            out = fn(*args, **kwargs)
             totals[part] += time.perf_counter() - start
-            return out
-
-        return counted
-
-    def clocked_reset(fn):
-        def counted(**kwargs):
-            start = time.perf_counter()
-            out = fn(**kwargs)
-            totals["resets"] += time.perf_counter() - start
             return out
 
         return counted
@@ -154,7 +145,7 @@ def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
     def timed_env(spec_):
         env = make_env_from_spec(spec_)
         env.step = clocked(env.step, "simulator")
-        env.reset = clocked_reset(env.reset)
+        env.reset = clocked(env.reset, "resets")
         return env
 
     def timed_policy(self, env_id):
