@@ -358,7 +358,7 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
     """Build the environment ``env_id`` with a fixed goal configuration; see the module docstring.
 
     ``reset_cache``: Meta-World only; restore each goal's remembered reset state instead of simulating it
-    (:mod:`labcore.reset_cache`; the episodes are the same bit for bit, about a fifth cheaper). ``None``: on,
+    (:mod:`labcore.reset_cache`; the episodes are the same bit for bit, each reset about 15x cheaper). ``None``: on,
     unless the environment variable ``LAB_RESET_CACHE`` is ``0``.
     """
     simulator, name = check_env_id(env_id)

@@ -1,14 +1,14 @@
 """Meta-World's reset, remembered: restore the state a goal's reset reaches instead of simulating it again.
 
 ``reset`` in Meta-World 3 runs its task's ``reset_model`` twice, and each run
-steps the simulator 250 times to bring the hand to its start: about 14 ms on
-one core here, as long as 38 environment steps, a fifth of the cost of a
-150-step episode. Yet the state it reaches depends only on the task, its frozen
+steps the simulator 250 times to bring the hand to its start: 7-9 ms on one
+core here, as long as 14-43 environment steps
+(:mod:`labcore.benchmarks.reset_cache_speed`). Yet the state it reaches depends only on the task, its frozen
 goal vector (``_last_rand_vec``, set by ``set_task``) and the versions of
 Meta-World and MuJoCo (``reset`` ignores its seed). So the lab simulates each
 goal's reset once, keeps what it reached, in memory and on disk beside the goal
-sets (:func:`labcore.envs.goal_cache_dir`), and afterwards puts it back in about
-0.1 ms. The lab evaluates on the same goal sets again and again, so after the
+sets (:func:`labcore.envs.goal_cache_dir`), and afterwards puts it back, about
+15x faster. The lab evaluates on the same goal sets again and again, so after the
 first run on a machine nearly every reset is a restore.
 
 What a restore puts back:

@@ -60,7 +60,7 @@ from labcore.rollouts import PolicySpec, collection_jobs, default_workers, evalu
 def bare_env_step(task: str, episodes: list) -> tuple[float, float]:
     """Meta-World's own environment replaying ``episodes``' actions open-loop, one core: steps per second of
     ``env.step`` alone, and of whole episodes (``reset`` included: Meta-World's reset steps the simulator 500 times to
-    bring the hand home, the cost of about 38 environment steps, which the lab's reset cache restores instead)."""
+    bring the hand home, which the lab's reset cache restores instead: :mod:`labcore.benchmarks.reset_cache_speed`)."""
     import metaworld
 
     by_seed: dict[int, list] = {}
