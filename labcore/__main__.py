@@ -154,7 +154,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         from labcore.policy_label_study import run_study
 
         result = run_study(profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, cell_dir=Path(args.out),
-                           max_cells=args.max_cells, methods=args.methods, training_seeds=args.training_seeds, storage=args.storage,
+                           max_cells=args.max_cells, methods=args.methods, training_seeds=args.training_seeds, datasets=args.datasets,
+                           storage=args.storage,
                            ray_address=args.ray, retries=retries)
         print(f"{result['cells_done']} of {result['cells_planned']} cells done"
               + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
@@ -334,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now")
     p.add_argument("--methods", nargs="+", default=None, help="ppl-study, online: run only these methods' cells now")
     p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study, online: run only these seeds' cells now")
+    p.add_argument("--datasets", nargs="+", default=None, choices=["homogeneous", "heterogeneous"],
+                   help="ppl-study: run only these datasets' cells now")
     p.add_argument("--partial", action="store_true",
                    help="online: write --merged from the cells done so far, marked incomplete with the missing cells listed; "
                         "runs no cell unless --task / --methods / --training-seeds select some")

@@ -135,13 +135,55 @@ class MetaWorldGoals:
     """The 50 ``metaworld.Task`` tuples, as ``MT1.train_tasks``."""
 
 
-def goal_cache_dir():
-    """Where :func:`_metaworld_benchmark` keeps goal sets: ``<runs>/cache/metaworld-<version>/``."""
+@functools.lru_cache(maxsize=1)
+def _metaworld_version() -> str:
     from importlib.metadata import version
 
+    return version("metaworld")  # read once: it scans the installed distributions (about 2 ms)
+
+
+_COMPILED_MODELS: dict[tuple, object] = {}
+"""This process's compiled Meta-World models, by (file, size, modification time); handed out only as copies."""
+
+
+@contextlib.contextmanager
+def reused_compiled_models():
+    """While active, ``mujoco.MjModel.from_xml_path(path)`` returns a copy of this process's compiled model of ``path``.
+
+    Compiling a task's XML is 98% of building a Meta-World environment (about 0.17 s here); a copy of the compiled
+    model (``copy.deepcopy``, i.e. ``mj_copyModel``) is the same model, array for array, in about a tenth of that
+    (the episodes are the same bit for bit: tested). Each environment gets its own copy, since Meta-World moves the
+    bodies and sites of its model at every reset. Nothing in gymnasium or Meta-World offers this, hence the patch,
+    which lasts only as long as the ``with`` block.
+    """
+    import copy
+
+    import mujoco
+
+    original = mujoco.MjModel.__dict__["from_xml_path"]
+    compile_xml = original.__func__
+
+    def from_xml_path(path, *args, **kwargs):
+        if args or kwargs:  # an assets dictionary: compiled as asked
+            return compile_xml(path, *args, **kwargs)
+        stat = os.stat(path)
+        key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns)
+        if key not in _COMPILED_MODELS:
+            _COMPILED_MODELS[key] = compile_xml(path)
+        return copy.deepcopy(_COMPILED_MODELS[key])
+
+    mujoco.MjModel.from_xml_path = staticmethod(from_xml_path)
+    try:
+        yield
+    finally:
+        mujoco.MjModel.from_xml_path = original
+
+
+def goal_cache_dir():
+    """Where :func:`_metaworld_benchmark` keeps goal sets: ``<runs>/cache/metaworld-<version>/``."""
     from labcore.paths import runs_root
 
-    return runs_root() / "cache" / f"metaworld-{version('metaworld')}"
+    return runs_root() / "cache" / f"metaworld-{_metaworld_version()}"
 
 
 @functools.lru_cache(maxsize=256)
@@ -165,7 +207,8 @@ def _metaworld_benchmark(task: str, benchmark_seed: int) -> MetaWorldGoals:
             return MetaWorldGoals({task: _metaworld_class(task)}, tasks)
     except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError):
         pass
-    benchmark = metaworld.MT1(task, seed=benchmark_seed)
+    with reused_compiled_models():
+        benchmark = metaworld.MT1(task, seed=benchmark_seed)
     try:
         from labcore.atomic import atomic_path
 
@@ -369,7 +412,8 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
         if not (0 <= goal < GOALS_PER_SEED):
             raise ValueError(f"Meta-World goal must lie in 0..{GOALS_PER_SEED - 1}; got {goal}.")
         benchmark = _metaworld_benchmark(task, int(benchmark_seed))
-        env = benchmark.train_classes[task]()
+        with reused_compiled_models():
+            env = benchmark.train_classes[task]()
         env.set_task(benchmark.train_tasks[goal])
         env.max_path_length = max(env.max_path_length, max_episode_steps)
         from labcore.reset_cache import MetaWorldResetCache

@@ -324,13 +324,15 @@ def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progres
 
 def run_study(profile: str, tasks=None, workers: int | None = None, progress: bool = True, cell_dir: Path = CELL_DIR,
               max_cells: int | None = None, scale: StudyScale | None = None, methods=None, training_seeds=None,
-              storage: Path | None = None, ray_address: str | None = None, retries: int = 0) -> dict:
+              storage: Path | None = None, ray_address: str | None = None, retries: int = 0, datasets=None) -> dict:
     """Run every missing cell of the profile (at most ``max_cells``) through :mod:`labcore.sweep`, then merge all cell files.
 
-    ``methods`` / ``training_seeds`` restrict what runs *now* (e.g. BC on every task first, to see which tasks
-    leave room above BC); the other cells stay planned and are listed as missing in the merged record. Datasets and
-    BC checkpoints are artefacts under ``storage`` (default ``runs/sweeps/ppl-study/<profile>``), remade when a
-    cell that needs them finds them missing.
+    ``methods`` / ``training_seeds`` / ``datasets`` restrict what runs *now* (e.g. BC on every task first, to see which
+    tasks leave room above BC); the other cells stay planned and are listed as missing in the merged record. Datasets
+    and BC checkpoints are artefacts under ``storage`` (default ``runs/sweeps/ppl-study/<profile>``), remade when a
+    cell that needs them finds them missing; a BC checkpoint that comes out different from the one its finished
+    cells were trained from (other code, another CPU) makes those of them in the selection run again (the others
+    count as missing until a run selects them).
     """
     from labcore.sweep import Sweep, run_sweep
 
@@ -344,14 +346,23 @@ def run_study(profile: str, tasks=None, workers: int | None = None, progress: bo
     cells = sweep_cells(profile, scale, tasks)
     out = Path(cell_dir) / profile
     storage = Path(storage) if storage is not None else runs_dir("sweeps", "ppl-study", profile)
-    todo, _ = Sweep(cells, out, storage).to_run()
-    chosen = [c for c in todo if c.config.get("method") is not None
-              and (methods is None or c.config["method"] in methods) and (training_seeds is None or c.config["seed"] in training_seeds)]
+    if datasets is not None and set(datasets) - set(DATASETS):
+        raise ValueError(f"unknown dataset(s) {sorted(set(datasets) - set(DATASETS))}; the study has {DATASETS}.")
+    todo_keys = {c.key for c in Sweep(cells, out, storage).to_run()[0]}
+    selected = [c for c in cells if c.config.get("method") is not None
+                and (methods is None or c.config["method"] in methods) and (training_seeds is None or c.config["seed"] in training_seeds)
+                and (datasets is None or c.config["dataset"] in datasets)]
+    missing = [c for c in selected if c.key in todo_keys]
     if max_cells is not None:
-        chosen = chosen[:max_cells]
+        # a bounded run takes only missing cells: finished ones made stale by a remade BC checkpoint wait for a later run
+        missing = missing[:max_cells]
+        chosen = missing
+    else:
+        # the finished cells of the selection go along: skipped, unless their BC checkpoint comes out different when remade
+        chosen = [c for c in selected if c.key not in todo_keys or c in missing] if missing else []
     planned = sum(1 for c in cells if c.config.get("method") is not None)
-    print(f"ppl-study ({profile}): {planned} cells, {planned - sum(1 for c in todo if c.config.get('method'))} already done, "
-          f"{len(chosen)} to run now", flush=True)
+    print(f"ppl-study ({profile}): {planned} cells, {planned - sum(1 for c in cells if c.key in todo_keys and c.config.get('method'))} "
+          f"already done, {len(missing)} to run now", flush=True)
     if chosen:
         run_sweep(with_inputs(cells, chosen), out, storage, ray_address=ray_address, retries=retries, workers=workers, progress=progress,
                   desc=f"ppl-study {profile}", cell_progress=progress)
@@ -497,14 +508,19 @@ def _say(config: dict, ev, timings: dict) -> None:
 def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CELL_DIR) -> dict:
     """The study record from the cell files: per task, dataset and method the pooled success with its Wilson interval.
 
-    Cells without a (current) file are listed under ``missing_cells``, never silently left out.
+    Cells without a current file (missing, of another protocol, or stale: computed from a BC checkpoint or dataset whose
+    result has since been made again differently, see :mod:`labcore.sweep`) are listed under ``missing_cells``, never
+    silently left out.
     """
+    from labcore.sweep import Sweep
+
     cells = planned_cells(scale, tasks)
+    current = Sweep(sweep_cells(profile, scale, tasks), Path(cell_dir) / profile).records()
     results: dict = {}
     missing = []
     for task, dataset, method, seed in cells:
-        record = read_cell(cell_path(profile, task, dataset, method, seed, cell_dir), protocol_hash(protocol(scale, task, dataset, method)))
-        if record is None:
+        record = current.get(f"{task}/{dataset}/{method}/seed{seed}")
+        if record is None or "success_rate" not in record:
             missing.append(f"{task}/{dataset}/{method}/seed{seed}")
             continue
         entry = results.setdefault(task, {}).setdefault(dataset, {"data": record["data"], "methods": {}})["methods"].setdefault(method, {"per_seed": []})

@@ -35,6 +35,7 @@ belongs to another key, is simulated again and rewritten. No library does this
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import pickle
 from dataclasses import dataclass
@@ -69,17 +70,23 @@ class ResetState:
     """The info ``reset`` returned."""
 
 
-def reset_key(base) -> tuple | None:
-    """The cache key of a raw Meta-World environment's next reset, or ``None`` when its goal is not frozen."""
+@functools.lru_cache(maxsize=1)
+def _simulator_versions() -> tuple[str, str]:
+    """``(metaworld version, mujoco version)``, read once: reading a package's metadata scans the installed
+    distributions (about 2 ms, the time of six environment steps, at every reset before it was cached)."""
     from importlib.metadata import version
 
     import mujoco
 
+    return version("metaworld"), mujoco.__version__
+
+
+def reset_key(base) -> tuple | None:
+    """The cache key of a raw Meta-World environment's next reset, or ``None`` when its goal is not frozen."""
     if not getattr(base, "_freeze_rand_vec", False) or getattr(base, "_last_rand_vec", None) is None:
         return None
     goal = np.asarray(base._last_rand_vec, dtype=np.float64)
-    return (type(base).__name__, goal.tobytes(), bool(getattr(base, "_partially_observable", False)),
-            version("metaworld"), mujoco.__version__)
+    return (type(base).__name__, goal.tobytes(), bool(getattr(base, "_partially_observable", False)), *_simulator_versions())
 
 
 def capture_reset(env, key: tuple, obs: np.ndarray, info: dict) -> ResetState:

@@ -7,7 +7,8 @@ result: the episode seed drives both ``env.reset(seed=...)`` and the
 (:func:`labcore.parallel.map_in_workers`, which ends them all on an
 interrupt), one per core by default; each keeps its environments
 and policies alive between jobs, because building a Meta-World environment costs
-about 0.13 s (and its goal set 0.65 s the first time, see :mod:`labcore.envs`).
+about 0.17 s the first time in a process (compiling its model; later ones copy it, about 0.02 s) and its goal set
+0.65 s the first time on a machine (see :mod:`labcore.envs`).
 
 Episodes of a learned (checkpoint) policy run :data:`LOCKSTEP_ENVS` at a time
 in one worker (:func:`run_lockstep`), so that the policy is asked once per step
@@ -242,10 +243,15 @@ def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob, on_step: Callable
 
 #: Episodes of a learned policy one worker steps side by side, so that the policy is called once per step for all of
 #: them (one [K, obs_dim] forward pass instead of K single-row ones; a single-row pass costs about a sixth of a
-#: simulator step). Jobs are grouped in their given order *before* they are dispatched, so the numbers do not depend
-#: on the number of workers. A batched forward pass may round differently from a single-row one in the last bit, so
-#: these episodes are reproducible as groups (:func:`run_lockstep`), not one by one with :func:`run_episode`.
-LOCKSTEP_ENVS = 5
+#: simulator step, and right after the simulator has run, with the policy's weights out of the caches, a 5-row pass
+#: still costs about a fifth of a step per row: 10 rows halve that). Jobs are grouped in their given order *before*
+#: they are dispatched, so the numbers do not depend on the number of workers. A batched forward pass may round
+#: differently from a single-row one in the last bit, so these episodes are reproducible as groups
+#: (:func:`run_lockstep`), not one by one with :func:`run_episode`. With this torch on this project's CPUs every
+#: batch of four rows or more gives each row the same bits (fewer rows take other kernels; tested), so groups of 10
+#: give the episodes that groups of 5 gave wherever both have at least four jobs per group, as every committed
+#: result's job counts do (50 or fewer goals per benchmark seed, in runs of 2-5, 20, 25, 30, 32, 50 or 64 jobs).
+LOCKSTEP_ENVS = 10
 
 
 def run_lockstep(envs: Sequence, policy, jobs: Sequence[EpisodeJob]) -> list[Episode]:
@@ -276,7 +282,9 @@ def run_lockstep(envs: Sequence, policy, jobs: Sequence[EpisodeJob]) -> list[Epi
     while active:
         mean, std = policy.action_distribution(np.stack([current[i] for i in active]))
         mean = np.asarray(mean, dtype=np.float64).reshape(len(active), len(low))
-        std = np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+        std = np.asarray(std, dtype=np.float64)
+        if std.shape != mean.shape:  # most policies return one row per observation already
+            std = np.broadcast_to(std, mean.shape)
         if not np.isfinite(mean).all():
             raise FloatingPointError(f"policy {policy.policy_id!r} produced a non-finite action mean.")
         still = []
@@ -290,7 +298,7 @@ def run_lockstep(envs: Sequence, policy, jobs: Sequence[EpisodeJob]) -> list[Epi
             else:  # run_episode's Gaussian step
                 row_std = zeros if job.deterministic else std[row]
                 sampled = mean[row] + row_std * rngs[i].standard_normal(len(low))
-                executed = np.clip(sampled, low, high)
+                executed = np.minimum(np.maximum(sampled, low), high)  # np.clip's result, without its dispatch overhead
             rec["sampled_actions"][t], rec["actions"][t], rec["action_mean"][t], rec["action_std"][t] = sampled, executed, mean[row], row_std
             obs, reward, terminated, truncated, info = envs[i].step(executed.astype(action_dtype))
             current[i] = buf.observations[t + 1] = obs
@@ -330,7 +338,7 @@ def _env_for(spec: EnvSpec):
     if key not in _ENVS:
         _ENVS[key] = make_env_from_spec(spec)
     env = _ENVS[key]
-    set_goal(env, spec)  # building a Meta-World environment costs ~0.13 s, re-targeting it almost nothing
+    set_goal(env, spec)  # re-targeting a built environment costs almost nothing, building one 0.02-0.17 s
     return env
 
 
@@ -455,7 +463,7 @@ def _run_groups(groups, policies, workers: int, desc: str, progress: bool) -> li
             if group[0].env.env_id.startswith("metaworld/"):
                 key = (group[0].env.env_id, group[0].env.max_episode_steps)
                 largest[key] = max(largest.get(key, group), group, key=len)
-        for group in largest.values():  # built here once per process (~0.13 s each); forked workers inherit them
+        for group in largest.values():  # built here once per process; forked workers inherit them
             _envs_for([job.env for job in group])
         results = map_in_workers(_run_group, payload, workers, chunksize=chunksize, desc=desc, progress=progress, initializer=_init_worker)
     return [episode for group in results for episode in group]

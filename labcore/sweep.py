@@ -11,6 +11,21 @@ re-run skips every cell whose file holds the expected hash (of its function,
 config and inputs' hashes) and says how many it skipped; a damaged file (a
 truncated JSON) counts as missing and the cell is recomputed.
 
+A hash of configs cannot see the code or the machine, and on a new machine the
+artefacts are made again (the results were committed, the datasets were not):
+a checkpoint trained again by changed code, or by the same code on another
+CPU, can differ in its last bits, and a policy evaluated from it can succeed
+on one goal more or less. So each result file also records what its inputs'
+results were when it ran (``sweep.input_results``: their
+:func:`result_fingerprint`, i.e. everything but timings and bookkeeping), and
+a result is current only while its inputs' results still match. When a cell is
+made again and comes out different, the cells computed from its old result are
+stale and are computed again, in the same run; a file from before these
+fingerprints existed is taken to have been computed from the inputs' results
+found beside it, and is stamped so before anything is recomputed. An artefact
+folder carries its result's fingerprint too, so a folder left by another run
+is not mistaken for the one its result file describes.
+
 Ray does the scheduling on a cluster; what it does not do, and this module
 does, is decide which cells of a grid are already done, retry a cell that
 raised (``--retries``) while the others go on, write each result exactly once
@@ -40,7 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from labcore.atomic import write_json_atomic
+from labcore.atomic import write_json_atomic, write_text_atomic
 
 RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
 """Set before Ray is imported: no usage statistics sent, no auth token written under ``~/.ray`` that a later local cluster would trip on."""
@@ -81,6 +96,36 @@ def safe_name(key: str) -> str:
 def content_hash(function: str, config: dict, input_hashes: list[str]) -> str:
     """sha256 (16 hex digits) of the cell's function, its config and its inputs' hashes, in a canonical JSON form."""
     text = json.dumps({"function": function, "config": config, "inputs": input_hashes}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+RUNNER_FIELDS = ("sweep",)
+"""Fields of a result file that the runner writes (bookkeeping, not part of what the cell computed)."""
+UNKNOWN_INPUT = "unknown"
+"""Stands for an input result nobody recorded; it matches no fingerprint, so the cell that read it is computed again."""
+ARTEFACT_FINGERPRINT = ".result_fingerprint"
+"""File in an artefact folder naming the fingerprint of the result it was made with."""
+
+
+def _input_results(record: dict) -> dict | None:
+    """What a record says its inputs' results were (``None``: a file from before input fingerprints)."""
+    return (record.get("sweep") or {}).get("input_results")
+
+
+def _without_timings(value):
+    """``value`` without dictionary entries whose key ends in ``_s`` (seconds: they differ between runs of the same computation)."""
+    if isinstance(value, dict):
+        return {k: _without_timings(v) for k, v in value.items() if not (isinstance(k, str) and k.endswith("_s"))}
+    if isinstance(value, list):
+        return [_without_timings(v) for v in value]
+    return value
+
+
+def result_fingerprint(record: dict, hash_field: str = "cell_hash") -> str:
+    """sha256 (16 hex digits) of what a cell computed: its result without the runner's fields, its hash field and its
+    timings (keys ending in ``_s``). Two runs of a cell agree on it exactly when their numbers agree."""
+    kept = {k: v for k, v in record.items() if k not in RUNNER_FIELDS and k != hash_field}
+    text = json.dumps(_without_timings(kept), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -179,6 +224,8 @@ class SweepReport:
     not_run: list[str] = field(default_factory=list)
     """Cells not attempted because an input failed."""
     attempts: dict[str, int] = field(default_factory=dict)
+    requeued: dict[str, int] = field(default_factory=dict)
+    """Key -> how often the cell went stale during this run (an input came out different) and was put back."""
     seconds: float = 0.0
 
     @property
@@ -202,9 +249,74 @@ class Sweep:
     def artefact_dir(self, cell: Cell) -> Path | None:
         return self.storage / f"{safe_name(cell.key)}-{self.hashes[cell.key]}" if cell.artefacts else None
 
-    def record(self, key: str) -> dict | None:
+    def _stored(self, key: str) -> dict | None:
+        """The file's record if it carries the expected hash, current inputs or not."""
         cell = self.by_key[key]
         return read_record(self.path(cell), self.hashes[key], cell.hash_field)
+
+    def fingerprint(self, key: str, record: dict | None = None) -> str | None:
+        record = self.record(key) if record is None else record
+        return None if record is None else result_fingerprint(record, self.by_key[key].hash_field)
+
+    def input_fingerprints(self, cell: Cell) -> dict[str, str | None]:
+        """Input key -> the fingerprint of its current result (``None``: it has none)."""
+        return {k: self.fingerprint(k) for k in cell.inputs}
+
+    def record(self, key: str) -> dict | None:
+        """The cell's finished record, or ``None`` when it is missing, damaged, of another hash, or stale: computed from
+        an input result that has since been made again differently, or reading an input that is itself stale. An input
+        whose file is missing or damaged decides nothing until it has been made again."""
+        record = self._stored(key)
+        if record is None:
+            return None
+        used = _input_results(record) or {}
+        for k in self.by_key[key].inputs:
+            now = self.fingerprint(k)
+            if now is None:
+                if self._stored(k) is not None:  # the input is there but stale: so is everything computed from it
+                    return None
+            elif used.get(k) is not None and used[k] != now:
+                return None
+        return record
+
+    def stale(self, key: str) -> bool:
+        """Whether the file holds a record of the right hash whose inputs' results have changed since."""
+        return self._stored(key) is not None and self.record(key) is None
+
+    def adopt_unstamped(self) -> list[str]:
+        """Stamp records written before input fingerprints existed with their inputs' current fingerprints (the results
+        they were computed from, as far as anyone can tell), so that a later change of an input makes them stale. An
+        input without a record is left out of the stamp (unknown); :meth:`finish` fills it in if that input is made."""
+        stamped = []
+        for cell in self.cells:
+            record = self._stored(cell.key)
+            if record is None or not cell.inputs or _input_results(record) is not None:
+                continue
+            used = {k: v for k, v in self.input_fingerprints(cell).items() if v is not None}
+            if not used:
+                continue
+            record["sweep"] = dict(record.get("sweep") or {}, input_results=used)
+            write_json_atomic(self.path(cell), record)
+            stamped.append(cell.key)
+        return stamped
+
+    def artefacts_present(self, cell: Cell) -> bool:
+        """The cell's artefact folder exists and was made with the result its file holds (a folder without a
+        fingerprint, from before they were written, is taken as it is)."""
+        folder = self.artefact_dir(cell)
+        if folder is None or not folder.is_dir():
+            return False
+        mark = folder / ARTEFACT_FINGERPRINT
+        return not mark.is_file() or mark.read_text().strip() == self.fingerprint(cell.key)
+
+    def dependants(self, key: str) -> list[Cell]:
+        """Cells that read ``key``'s result, directly or through others, in study order."""
+        reached, out = {key}, []
+        for cell in self.cells:
+            if any(k in reached for k in cell.inputs):
+                reached.add(cell.key)
+                out.append(cell)
+        return out
 
     def records(self) -> dict[str, dict]:
         """Every finished cell's record (key -> record); unfinished cells are absent."""
@@ -228,20 +340,39 @@ class Sweep:
                 if cell.key in needed:
                     for key in cell.inputs:
                         source = self.by_key[key]
-                        missing = key not in done or (source.artefacts and not self.artefact_dir(source).is_dir())
+                        missing = key not in done or (source.artefacts and not self.artefacts_present(source))
                         if key not in needed and missing:
                             needed.add(key)
                             changed = True
         return [c for c in self.cells if c.key in needed], [c.key for c in self.cells if c.key not in needed and c.key in done]
 
-    def finish(self, cell: Cell, result: dict, seconds: float, attempts: int) -> dict:
+    def finish(self, cell: Cell, result: dict, seconds: float, attempts: int, input_results: dict[str, str | None]) -> list[Cell]:
+        """Write the cell's record (``input_results``: its inputs' fingerprints when it was started) and return the
+        cells that were current before but are stale now, because this result differs from the one they were computed
+        from (and the cell itself, if one of its inputs was made again while it ran, as can happen on a cluster)."""
         record = dict(result)
         threads = record.pop(TORCH_THREADS_FIELD, None)
         record[cell.hash_field] = self.hashes[cell.key]
         record["sweep"] = {"key": cell.key, "inputs": {k: self.hashes[k] for k in cell.inputs}, "seconds": seconds, "attempts": attempts,
-                           "torch_threads": threads}
+                           "torch_threads": threads, "input_results": input_results}
+        old = self._stored(cell.key)
+        before = None if old is None else self.fingerprint(cell.key, old)
+        candidates = [c for c in self.dependants(cell.key) if self._stored(c.key) is not None]
+        was_current = {c.key for c in candidates if self.record(c.key) is not None}
+        # A reader whose file does not say what it read of this cell was computed from the result now replaced; if
+        # there was none (a damaged or deleted file), nobody can vouch for it, and it is computed again.
+        for c in candidates:
+            stored = self._stored(c.key)
+            used = _input_results(stored)
+            if cell.key in c.inputs and (used is None or used.get(cell.key) is None):
+                stored["sweep"] = dict(stored.get("sweep") or {}, input_results={**(used or {}), cell.key: before or UNKNOWN_INPUT})
+                write_json_atomic(self.path(c), stored)
         write_json_atomic(self.path(cell), record)
-        return record
+        folder = self.artefact_dir(cell)
+        if folder is not None and folder.is_dir():
+            write_text_atomic(folder / ARTEFACT_FINGERPRINT, self.fingerprint(cell.key, record) + "\n")
+        itself = [cell] if self.stale(cell.key) else []
+        return itself + [c for c in candidates if c.key in was_current and self.stale(c.key)]
 
     def call_args(self, cell: Cell, workers: int | None, progress: bool) -> tuple:
         inputs = {k: self.record(k) for k in cell.inputs}
@@ -268,6 +399,9 @@ def run_sweep(cells: list[Cell], out, storage=None, ray_address: str | None = No
     if retries < 0:
         raise ValueError(f"retries must be >= 0; got {retries}.")
     sweep = Sweep(cells, out, storage)
+    stamped = sweep.adopt_unstamped()
+    if stamped:
+        print(f"{desc}: {len(stamped)} result file(s) from before input fingerprints stamped with their inputs' current results", flush=True)
     todo, skipped = sweep.to_run()
     report = SweepReport(cells=len(sweep.cells), skipped=skipped)
     where = "in this process" if ray_address is None else f"on the Ray cluster at {ray_address}"
@@ -290,11 +424,47 @@ def _blocked(cell: Cell, report: SweepReport) -> bool:
     return any(k in report.failed or k in report.not_run for k in cell.inputs)
 
 
+MAX_REQUEUES = 3
+"""How often one run puts a cell back after it went stale before giving up on it (a guard, not a setting)."""
+
+
+def _requeue(sweep: Sweep, cell: Cell, stale: list[Cell], report: SweepReport, queue: list[Cell], bar, desc: str,
+             running: set[str] = frozenset()) -> list[Cell]:
+    """Put the cells made stale by ``cell``'s new result back into ``queue`` (study order) and return them; a cell
+    that is running now is left alone (its own :meth:`Sweep.finish` finds it stale and it comes back then)."""
+    queued = {c.key for c in queue}
+    added = []
+    for c in stale:
+        if c.key in queued or c.key in running:
+            continue
+        for done in (report.skipped, report.ran):
+            if c.key in done:
+                done.remove(c.key)
+        report.requeued[c.key] = report.requeued.get(c.key, 0) + 1
+        if report.requeued[c.key] > MAX_REQUEUES:
+            report.failed[c.key] = f"{c.key} went stale {report.requeued[c.key]} times in one run: its inputs keep changing\n"
+            continue
+        report.attempts[c.key] = 0  # a fresh computation: its retries start again
+        added.append(c)
+    if not added:
+        return []
+    print(f"{desc}: {cell.key} came out different from its earlier result (made again, by other code or on another "
+          f"machine); {len(added)} cell(s) computed from the earlier one are stale and run again: "
+          + ", ".join(c.key for c in added), flush=True)
+    order = {c.key: i for i, c in enumerate(sweep.cells)}
+    queue[:] = sorted(queue + added, key=lambda c: order[c.key])
+    bar.total = (bar.total or 0) + len(added)
+    bar.refresh()
+    return added
+
+
 def _run_in_process(sweep: Sweep, todo: list[Cell], report: SweepReport, _address, retries: int, workers, progress: bool, desc: str,
                     cell_progress: bool) -> None:
     bar = _bar(len(todo), desc, progress)
+    queue = list(todo)
     try:
-        for cell in todo:
+        while queue:
+            cell = queue.pop(0)
             if _blocked(cell, report):
                 report.not_run.append(cell.key)
                 bar.update(1)
@@ -303,14 +473,16 @@ def _run_in_process(sweep: Sweep, todo: list[Cell], report: SweepReport, _addres
                 report.attempts[cell.key] = attempt
                 bar.set_postfix_str(f"running {cell.key}, failed {len(report.failed)}")
                 start = time.perf_counter()
+                used = sweep.input_fingerprints(cell)
                 try:
                     result = execute_cell(*sweep.call_args(cell, workers, cell_progress))
                 except Exception:  # noqa: BLE001 - reported with its traceback; an interrupt still stops the sweep
                     report.failed[cell.key] = traceback.format_exc()
                     continue
                 report.failed.pop(cell.key, None)
-                sweep.finish(cell, result, time.perf_counter() - start, attempt)
+                stale = sweep.finish(cell, result, time.perf_counter() - start, attempt, used)
                 report.ran.append(cell.key)
+                _requeue(sweep, cell, stale, report, queue, bar, desc)
                 break
             bar.update(1)
     finally:
@@ -354,13 +526,20 @@ def _run_on_ray(sweep: Sweep, todo: list[Cell], report: SweepReport, address: st
                 elif all(k in available or k in report.ran for k in cell.inputs):
                     pending.remove(cell)
                     report.attempts[cell.key] = report.attempts.get(cell.key, 0) + 1
-                    running[remote.remote(*sweep.call_args(cell, workers, cell_progress))] = (cell, time.perf_counter())
+                    used = sweep.input_fingerprints(cell)
+                    try:
+                        args = sweep.call_args(cell, workers, cell_progress)
+                    except Exception:  # noqa: BLE001 - an input without a current result: this cell cannot run now
+                        report.failed[cell.key] = traceback.format_exc()
+                        bar.update(1)
+                        continue
+                    running[remote.remote(*args)] = (cell, time.perf_counter(), used)
             bar.set_postfix_str(f"running {len(running)}, failed {len(report.failed)}")
             if not running:
                 continue
             ready, _ = ray.wait(list(running), num_returns=1)
             ref = ready[0]
-            cell, start = running.pop(ref)
+            cell, start, used = running.pop(ref)
             try:
                 result = ray.get(ref)
             except Exception:  # noqa: BLE001 - a RayTaskError (the cell raised) or a crashed worker after Ray's own retries
@@ -371,8 +550,10 @@ def _run_on_ray(sweep: Sweep, todo: list[Cell], report: SweepReport, address: st
                     continue
                 bar.update(1)
                 continue
-            sweep.finish(cell, result, time.perf_counter() - start, report.attempts[cell.key])
+            stale = sweep.finish(cell, result, time.perf_counter() - start, report.attempts[cell.key], used)
             report.ran.append(cell.key)
+            for again in _requeue(sweep, cell, stale, report, pending, bar, desc, {c.key for c, _, _ in running.values()}):
+                available.discard(again.key)
             bar.update(1)
     except BaseException:
         for ref in running:

@@ -9,7 +9,10 @@ Two config fields exist for the runner's own tests: ``sleep_s`` keeps a draw
 running long enough to be killed, and ``note_dir`` makes each attempt leave a
 file there (its process id, and how many attempts came before), so a test can
 kill the process of a running cell and count how often each cell ran;
-``fail_attempts`` makes a draw raise on its first attempts.
+``fail_attempts`` makes a draw raise on its first attempts; ``offset_file``
+names a file whose number is added to every draw, so a test can change a
+cell's results without changing its config (as changed code or another CPU
+would) and see the cells computed from the old results run again.
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ def draw_cell(config: dict, context: CellContext) -> dict:
         raise RuntimeError(f"draw {config['seed']}: attempt {attempt} fails on purpose")
     time.sleep(config.get("sleep_s", 0.0))
     values = np.random.default_rng(config["seed"]).standard_normal(config["n"])
+    offset = Path(config["offset_file"]) if config.get("offset_file") else None
+    if offset is not None and offset.is_file():
+        values = values + float(offset.read_text())
     np.save(context.artefact_dir / "draws.npy", values)
     return {"seed": config["seed"], "mean": float(values.mean())}
 
@@ -45,10 +51,14 @@ def total_cell(config: dict, context: CellContext) -> dict:
     return {"total": total, "means": [context.inputs[k]["mean"] for k in sorted(context.inputs)]}
 
 
-def cells(draws: int = 4, n: int = 1000, sleep_s: float = 0.0, note_dir: str | None = None, fail_attempts: int = 0) -> list[Cell]:
-    extra = {k: v for k, v in {"sleep_s": sleep_s, "note_dir": note_dir, "fail_attempts": fail_attempts}.items() if v}
+def cells(draws: int = 4, n: int = 1000, sleep_s: float = 0.0, note_dir: str | None = None, fail_attempts: int = 0,
+          offset_file: str | None = None, totals: int = 1) -> list[Cell]:
+    """The study: ``draws`` draw cells, then ``totals`` total cells reading all of them (``total``, ``total/1``, ...)."""
+    extra = {k: v for k, v in {"sleep_s": sleep_s, "note_dir": note_dir, "fail_attempts": fail_attempts, "offset_file": offset_file}.items() if v}
     grid = [Cell(f"draws/{k}", "labcore.sweep_check:draw_cell", {"seed": k, "n": n, **extra}, artefacts=True) for k in range(draws)]
-    return grid + [Cell("total", "labcore.sweep_check:total_cell", {}, inputs=tuple(c.key for c in grid))]
+    inputs = tuple(c.key for c in grid)
+    return grid + [Cell("total" if j == 0 else f"total/{j}", "labcore.sweep_check:total_cell", {} if j == 0 else {"copy": j}, inputs=inputs)
+                   for j in range(totals)]
 
 
 def merge(records: dict[str, dict]) -> dict:

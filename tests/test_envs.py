@@ -125,3 +125,29 @@ def test_meta_world_goal_sets_are_kept_on_disk_and_equal_mt1s(tmp_path, monkeypa
         assert len(__import__("pickle").loads(path.read_bytes())) == 50
     finally:
         _metaworld_benchmark.cache_clear()
+
+
+@pytest.mark.parametrize("task", ["bin-picking-v3", "door-open-v3", "sweep-into-v3"])
+def test_an_environment_built_from_a_copied_compiled_model_runs_the_same_episodes(task, monkeypatch):
+    """make_env copies the process's compiled model instead of compiling the XML again; nothing else changes."""
+    import contextlib
+
+    import mujoco
+
+    import labcore.envs as envs
+    from test_reset_cache import noisy_expert_episode
+
+    original = mujoco.MjModel.__dict__["from_xml_path"]
+    env_id = f"metaworld/{task}"
+    envs.make_env(env_id)  # the compiled model is in this process's cache from here on
+    copied = envs.make_env(env_id, reset_cache=False)
+    with monkeypatch.context() as m:
+        m.setattr(envs, "reused_compiled_models", contextlib.nullcontext)
+        compiled = envs.make_env(env_id, reset_cache=False)
+    assert copied.unwrapped.model is not compiled.unwrapped.model
+    for goal in (2, 9):
+        assert np.array_equal(noisy_expert_episode(copied, env_id, goal), noisy_expert_episode(compiled, env_id, goal))
+    assert mujoco.MjModel.__dict__["from_xml_path"] is original, "the patch lasts only while an environment is built"
+    other = envs.make_env(env_id, reset_cache=False)
+    other.unwrapped.model.body_pos[:] += 1.0  # each environment owns its copy
+    assert not np.array_equal(other.unwrapped.model.body_pos, copied.unwrapped.model.body_pos)

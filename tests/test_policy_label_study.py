@@ -360,3 +360,29 @@ def test_expert_share_averages_the_posteriors_over_each_segment(small_study_data
     by_hand = np.mean([policy.expert_posterior(e.actions[t], e.action_mean[t], e.observations[t]) for t in range(s, s + pool.length)])
     assert share.shape == (len(pool),) and np.all((share >= 0) & (share <= 1))
     assert share[k] == pytest.approx(by_hand, rel=1e-12)
+
+
+def test_a_run_of_unknown_methods_or_datasets_is_refused_before_anything_runs(tmp_path):
+    from labcore.policy_label_study import run_study
+
+    with pytest.raises(ValueError, match="unknown method"):
+        run_study("smoke", cell_dir=tmp_path, storage=tmp_path / "store", methods=["cpl", "sft"])
+    with pytest.raises(ValueError, match="unknown dataset"):
+        run_study("smoke", cell_dir=tmp_path, storage=tmp_path / "store", datasets=["mixed"])
+    assert not any(tmp_path.rglob("*.json"))
+
+
+def test_label_diagnostics_keep_the_entries_of_datasets_made_on_other_machines(tmp_path, monkeypatch):
+    import json
+    import sys
+
+    from labcore.benchmarks import label_diagnostics
+
+    out = tmp_path / "diagnostics.json"
+    earlier = {"agreement_with_expert_share": {"regret": 0.6, "return": 0.7}, "data_cell": "sweep-into-v3__homogeneous__data-0123"}
+    out.write_text(json.dumps({"profile": "paper", "datasets": {"sweep-into-v3__homogeneous": earlier}, "missing": []}))
+    monkeypatch.setattr(sys, "argv", ["label_diagnostics", "--sweep", str(tmp_path / "none"), "--out", str(out)])
+    label_diagnostics.main()
+    record = json.loads(out.read_text())
+    assert record["datasets"] == {"sweep-into-v3__homogeneous": earlier}
+    assert len(record["missing"]) == 11 and "sweep-into-v3__homogeneous" not in record["missing"]

@@ -124,6 +124,20 @@ def test_lockstep_evaluation_does_not_depend_on_the_number_of_workers(tmp_path):
         np.testing.assert_array_equal(a.observations, run_episode(make_env_from_spec(job.env), policy, job).observations)
 
 
+def test_side_by_side_groups_of_four_or_more_give_the_same_episodes_whatever_their_size(tmp_path):
+    """What :data:`labcore.rollouts.LOCKSTEP_ENVS` relies on: a batched forward pass gives each row the same bits for
+    any batch of at least four rows (torch's CPU kernels here), so groups of 5, 10 or 20 run the same episodes."""
+    from labcore.rollouts import PolicySpec, evaluation_jobs, run_jobs
+
+    jobs = evaluation_jobs("metaworld/button-press-v3", 1, 20, max_episode_steps=25)
+    spec = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
+    by_size = {size: run_jobs(jobs, [spec], workers=1, progress=False, lockstep=size) for size in (5, 10, 20)}
+    for size in (10, 20):
+        for a, b in zip(by_size[5], by_size[size]):
+            np.testing.assert_array_equal(a.actions, b.actions)
+            np.testing.assert_array_equal(a.observations, b.observations)
+
+
 def test_lockstep_collection_draws_each_episodes_noise_from_its_own_seed(tmp_path):
     """Sampling side by side: each episode's noise is its own generator's, in run_episode's order, so the executed
     actions are the recorded means plus that noise, and the labels are the Gaussian densities of the samples."""

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from labcore import sweep_check
-from labcore.sweep import Cell, Sweep, content_hash, resolve_hashes, run_sweep
+from labcore.sweep import Cell, Sweep, content_hash, resolve_hashes, result_fingerprint, run_sweep
 
 sys.path.insert(0, str(Path(__file__).parent))
 from local_ray import LocalRayCluster  # noqa: E402
@@ -100,6 +100,105 @@ def test_missing_artefacts_are_remade_when_a_cell_needs_them(tmp_path):
     assert report.ran == ["draws/0", "draws/1", "total"] and attempts(notes) == {0: 2, 1: 2}
 
 
+def _forget_artefacts(store: Path) -> None:
+    """A fresh machine: the result files were committed, the artefacts were not."""
+    for folder in store.iterdir():
+        for f in folder.iterdir():
+            f.unlink()
+        folder.rmdir()
+
+
+def test_a_remade_input_that_comes_out_the_same_leaves_its_dependants_alone(tmp_path):
+    cells = sweep_check.cells(draws=2, n=30, totals=2, offset_file=str(tmp_path / "offset"))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    _forget_artefacts(tmp_path / "store")
+    (tmp_path / "run" / "cells" / "total__1.json").unlink()
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    assert report.ran == ["draws/0", "draws/1", "total/1"] and "total" in report.skipped
+
+
+def test_a_remade_input_that_comes_out_different_makes_the_cells_computed_from_it_run_again(tmp_path, capsys):
+    offset = tmp_path / "offset"
+    cells = sweep_check.cells(draws=2, n=30, totals=3, offset_file=str(offset))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    sweep = Sweep(cells, tmp_path / "run", tmp_path / "store")
+    old_total = sweep.record("total")["total"]
+    # one file from before input fingerprints existed: it is stamped with the results beside it, then judged like the rest
+    legacy = sweep.path(sweep.by_key["total/2"])
+    record = json.loads(legacy.read_text())
+    del record["sweep"]["input_results"]
+    legacy.write_text(json.dumps(record))
+    _forget_artefacts(tmp_path / "store")
+    (tmp_path / "run" / "cells" / "total__1.json").unlink()
+    offset.write_text("1e-9")  # the draws now come out a little different, as on another CPU
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    assert report.complete and report.ran == ["draws/0", "draws/1", "total", "total/1", "total/2"] and report.skipped == []
+    assert "stale" in capsys.readouterr().out
+    records = Sweep(cells, tmp_path / "run", tmp_path / "store").records()
+    totals = {records[k]["total"] for k in ("total", "total/1", "total/2")}
+    assert len(totals) == 1 and totals != {old_total}, "every total is computed from the same, new draws"
+    for key in ("total", "total/1", "total/2"):
+        assert records[key]["sweep"]["input_results"] == {k: sweep.fingerprint(k) for k in ("draws/0", "draws/1")}
+    assert run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False).ran == []
+
+
+def test_a_stale_result_is_not_merged_and_a_stranger_artefact_folder_is_not_used(tmp_path):
+    offset = tmp_path / "offset"
+    cells = sweep_check.cells(draws=1, n=10, totals=2, offset_file=str(offset))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    sweep = Sweep(cells, tmp_path / "run", tmp_path / "store")
+    assert result_fingerprint(sweep.record("draws/0")) == sweep.fingerprint("draws/0")
+    draw = sweep.path(sweep.by_key["draws/0"])
+    record = json.loads(draw.read_text())
+    record["mean"] += 1.0  # as if the draw had been made again differently and the run stopped before the totals
+    draw.write_text(json.dumps(record))
+    assert sweep.record("total") is None and sweep.stale("total"), "a total computed from the old draw is not current"
+    assert set(Sweep(cells, tmp_path / "run").records()) == {"draws/0"}
+    record["sweep"]["seconds"] = 123.0  # timings and bookkeeping are not part of a result
+    assert result_fingerprint(record) == result_fingerprint(dict(record, sweep={}))
+    assert not sweep.artefacts_present(sweep.by_key["draws/0"]), "the folder was made with the old result"
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    assert report.ran == ["draws/0", "total", "total/1"]
+
+
+def test_legacy_or_damaged_inputs_remade_differently_still_send_their_readers_back(tmp_path):
+    offset = tmp_path / "offset"
+    cells = sweep_check.cells(draws=2, n=20, totals=2, offset_file=str(offset))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    sweep = Sweep(cells, tmp_path / "run", tmp_path / "store")
+    legacy = sweep.path(sweep.by_key["total"])  # a reader from before fingerprints, without any "sweep" field
+    record = json.loads(legacy.read_text())
+    del record["sweep"]
+    legacy.write_text(json.dumps(record))
+    damaged = sweep.path(sweep.by_key["draws/1"])  # and an input whose file is damaged
+    damaged.write_text(damaged.read_text()[:30])
+    (tmp_path / "run" / "cells" / "draws__0.json").unlink()
+    _forget_artefacts(tmp_path / "store")
+    offset.write_text("1e-9")
+    stamped = sweep.adopt_unstamped()
+    assert stamped == [], "a reader of a missing input is not stamped with a guess"
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    assert report.complete and report.ran == ["draws/0", "draws/1", "total", "total/1"]
+    records = Sweep(cells, tmp_path / "run").records()
+    assert records["total"]["total"] == records["total/1"]["total"]
+
+
+def test_a_stale_input_makes_what_reads_it_stale_too(tmp_path):
+    cells = sweep_check.cells(draws=1, n=10) + [Cell("report", "labcore.sweep_check:total_cell", {"of": "total"}, inputs=("total",))]
+    sweep = Sweep(cells, tmp_path / "run")
+    run_sweep(cells[:2], tmp_path / "run", progress=False)
+    report_file = sweep.path(sweep.by_key["report"])
+    report_file.parent.mkdir(parents=True, exist_ok=True)
+    report_file.write_text(json.dumps({"cell_hash": sweep.hashes["report"], "value": 1.0,
+                                       "sweep": {"input_results": {"total": sweep.fingerprint("total")}}}))
+    assert sweep.record("report") is not None
+    draw = sweep.path(sweep.by_key["draws/0"])
+    record = json.loads(draw.read_text())
+    record["mean"] += 1.0
+    draw.write_text(json.dumps(record))
+    assert sweep.stale("total") and sweep.stale("report"), "the report read a total that was computed from the old draw"
+
+
 @pytest.fixture(scope="session")
 def ray_cluster():
     pytest.importorskip("ray")
@@ -129,6 +228,19 @@ def test_a_sweep_on_ray_gives_the_same_results_as_in_process(ray_cluster, tmp_pa
     there = run_sweep(cells, tmp_path / "there", ray_address=ray_cluster.address, progress=False)
     assert here.complete and there.complete
     assert sweep_check.merge(Sweep(cells, tmp_path / "here").records()) == sweep_check.merge(Sweep(cells, tmp_path / "there").records())
+
+
+def test_on_ray_too_cells_computed_from_an_input_that_came_out_different_run_again(ray_cluster, tmp_path):
+    offset = tmp_path / "offset"
+    cells = sweep_check.cells(draws=2, n=30, totals=2, offset_file=str(offset))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", ray_address=ray_cluster.address, progress=False)
+    _forget_artefacts(tmp_path / "store")
+    (tmp_path / "run" / "cells" / "total__1.json").unlink()
+    offset.write_text("1e-9")
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", ray_address=ray_cluster.address, progress=False)
+    assert report.complete and sorted(report.ran) == ["draws/0", "draws/1", "total", "total/1"] and report.skipped == []
+    records = Sweep(cells, tmp_path / "run").records()
+    assert records["total"]["total"] == records["total/1"]["total"]
 
 
 def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):

@@ -17,7 +17,10 @@ of the gap with the segment's start.
 
 It reads the data cells' artefacts (episodes and pools) under ``--sweep``;
 datasets made elsewhere (a fresh clone has the results, not the datasets) are
-listed as missing, and the study command makes them again.
+listed as missing, and the study command makes them again. An existing
+``--out`` file keeps its entries for datasets not on this machine, each named
+with the data cell's folder (its hash), so results gathered over several
+machines add up instead of replacing each other.
 """
 
 from __future__ import annotations
@@ -59,14 +62,21 @@ def main() -> None:
     args = parser.parse_args()
     root = Path(args.sweep) / args.profile
     results, missing = {}, []
+    if args.out and Path(args.out).is_file():
+        from labcore.atomic import read_json_object
+
+        earlier = read_json_object(args.out, "delete it to start afresh")
+        if earlier.get("profile") == args.profile:
+            results = dict(earlier.get("datasets", {}))
     names = [f"{task}__{dataset}" for task in PPL_TASKS for dataset in ("homogeneous", "heterogeneous")]
     for name in tqdm(names, desc="datasets"):
         folders = sorted(root.glob(f"{name}__data-*"))
         if not folders:
-            missing.append(name)
+            if name not in results:
+                missing.append(name)
             continue
         print(f"{name}: scoring every step of its episodes", flush=True)
-        results[name] = diagnose(folders[-1])
+        results[name] = dict(diagnose(folders[-1]), data_cell=folders[-1].name)
         r = results[name]
         print(f"  gap quality  agreement: regret {r['agreement_with_gap_quality']['regret']:.3f}, return {r['agreement_with_gap_quality']['return']:.3f}")
         print(f"  expert share agreement: regret {r['agreement_with_expert_share']['regret']:.3f}, return {r['agreement_with_expert_share']['return']:.3f}")
@@ -77,6 +87,7 @@ def main() -> None:
     if args.out:
         from labcore.atomic import write_json_atomic
 
+        results = {name: results[name] for name in names if name in results}  # the study's order, whatever order they came in
         write_json_atomic(args.out, {"profile": args.profile, "datasets": results, "missing": missing,
                                      "command": f"python -m labcore.benchmarks.label_diagnostics --profile {args.profile} --out {args.out}"})
 
