@@ -276,15 +276,6 @@ def cell_path(profile: str, task: str, dataset: str, method: str, seed: int, cel
     return Path(cell_dir) / profile / f"{task}__{dataset}__{method}__seed{seed}.json"
 
 
-def read_cell(path: Path, expected_hash: str) -> dict | None:
-    """A finished cell with the expected protocol, or ``None`` (missing, damaged or stale files are recomputed)."""
-    try:
-        record = json.loads(Path(path).read_text())
-    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    return record if record.get("protocol_hash") == expected_hash and "success_rate" in record else None
-
-
 def planned_cells(scale: StudyScale, tasks=None) -> list[tuple[str, str, str, int]]:
     """Every cell ``(task, dataset, method, seed)``, in the order a run works through them: task by task,
     then training seed by seed, so that an interrupted run already holds complete comparisons."""
