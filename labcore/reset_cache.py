@@ -74,11 +74,11 @@ class ResetState:
 def _simulator_versions() -> tuple[str, str]:
     """``(metaworld version, mujoco version)``, read once: reading a package's metadata scans the installed
     distributions (about 2 ms, the time of six environment steps, at every reset before it was cached)."""
-    from importlib.metadata import version
-
     import mujoco
 
-    return version("metaworld"), mujoco.__version__
+    from labcore.envs import _metaworld_version  # one cached reading of the version for the whole lab
+
+    return _metaworld_version(), mujoco.__version__
 
 
 def reset_key(base) -> tuple | None:
