@@ -247,7 +247,8 @@ def run_episode(env, policy: BehaviourPolicy, job: EpisodeJob, on_step: Callable
 #: still costs about a fifth of a step per row: 10 rows halve that). Jobs are grouped in their given order *before*
 #: they are dispatched, so the numbers do not depend on the number of workers. A batched forward pass may round
 #: differently from a single-row one in the last bit, so these episodes are reproducible as groups
-#: (:func:`run_lockstep`), not one by one with :func:`run_episode`. With this torch on this project's CPUs every
+#: (:func:`run_lockstep`; :func:`rerun_jobs` replays some of a run by rerunning their groups), not one by one with
+#: :func:`run_episode`. With this torch on this project's CPUs every
 #: batch of four rows or more gives each row the same bits (fewer rows take other kernels; tested), so groups of 10
 #: give the episodes that groups of 5 gave wherever both have at least four jobs per group, as every committed
 #: result's job counts do (50 or fewer goals per benchmark seed, in runs of 2-5, 20, 25, 30, 32, 50 or 64 jobs).
@@ -430,10 +431,7 @@ def run_jobs(
 
     policies = tuple(policies)
     workers = default_workers() if workers is None else max(1, int(workers))
-    if lockstep is None:
-        # not Robosuite: an environment costs about 5 s to build there, more than side-by-side stepping saves
-        batchable = all(policies[job.policy_index].kind == "checkpoint" and not job.env.env_id.startswith("robosuite/") for job in jobs)
-        lockstep = LOCKSTEP_ENVS if batchable else 1
+    lockstep = _lockstep_size(jobs, policies) if lockstep is None else lockstep
     if lockstep > 1:
         return _run_groups(lockstep_groups(jobs, lockstep), policies, workers, desc, progress)
     payload = [(job, policies) for job in jobs]
@@ -444,6 +442,40 @@ def run_jobs(
     for spec in {job.env for job in jobs if job.env.env_id.startswith("robosuite/")}:
         _env_for(spec)  # build once here (~5 s); the forked workers inherit it instead of each building their own
     return map_in_workers(_run_job, payload, workers, chunksize=chunksize, desc=desc, progress=progress, initializer=_init_worker)
+
+
+def _lockstep_size(jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec]) -> int:
+    """:func:`run_jobs`' default: :data:`LOCKSTEP_ENVS` when every job runs a checkpoint policy, else one."""
+    # not Robosuite: an environment costs about 5 s to build there, more than side-by-side stepping saves
+    batchable = all(policies[job.policy_index].kind == "checkpoint" and not job.env.env_id.startswith("robosuite/") for job in jobs)
+    return LOCKSTEP_ENVS if batchable else 1
+
+
+def rerun_jobs(
+    jobs: Sequence[EpisodeJob], policies: Sequence[PolicySpec], indices: Sequence[int], workers: int | None = None,
+    desc: str = "episodes", progress: bool = True,
+) -> list[Episode]:
+    """Episodes ``indices`` of ``run_jobs(jobs, policies)``, bit for bit, without running all of ``jobs``.
+
+    Side-by-side episodes are reproducible as groups, not one by one (a batched forward pass may round
+    differently from a smaller one), so this runs the whole lockstep groups that hold the wanted jobs, exactly
+    as :func:`run_jobs` formed them, and returns the wanted episodes in the order of ``indices``.
+    """
+    policies = tuple(policies)
+    indices = [int(i) for i in indices]
+    bad = [i for i in indices if not 0 <= i < len(jobs)]
+    if bad:
+        raise IndexError(f"rerun_jobs: job indices {bad} are outside the {len(jobs)} jobs given; pass the run's full job list.")
+    lockstep = _lockstep_size(jobs, policies)
+    if lockstep == 1:  # each episode is reproducible on its own
+        return run_jobs([jobs[i] for i in indices], policies, workers, desc, progress, lockstep=1)
+    groups = lockstep_groups(jobs, lockstep)
+    starts = np.cumsum([0] + [len(group) for group in groups[:-1]])
+    needed = sorted({int(g) for g in np.searchsorted(starts, indices, side="right") - 1})
+    episodes = iter(_run_groups([groups[g] for g in needed], policies, default_workers() if workers is None else max(1, int(workers)),
+                                desc, progress))
+    by_job = {int(starts[g]) + k: next(episodes) for g in needed for k in range(len(groups[g]))}
+    return [by_job[i] for i in indices]
 
 
 def _run_groups(groups, policies, workers: int, desc: str, progress: bool) -> list[Episode]:

@@ -138,6 +138,22 @@ def test_side_by_side_groups_of_four_or_more_give_the_same_episodes_whatever_the
             np.testing.assert_array_equal(a.observations, b.observations)
 
 
+def test_rerun_jobs_gives_back_the_wanted_episodes_of_a_whole_run_bit_for_bit(tmp_path):
+    """Replaying two rollouts of a run (notebook 06's pair) must give the run's own episodes, also when they sit in
+    groups of different sizes (here 10 and 3), and must refuse an index outside the run."""
+    from labcore.rollouts import LOCKSTEP_ENVS, PolicySpec, collection_jobs, rerun_jobs, run_jobs
+
+    jobs = collection_jobs("metaworld/button-press-v3", LOCKSTEP_ENVS + 3, seed=4, max_episode_steps=20)
+    spec = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
+    whole = run_jobs(jobs, [spec], workers=1, progress=False)
+    wanted = [LOCKSTEP_ENVS + 1, 2]
+    for index, episode in zip(wanted, rerun_jobs(jobs, [spec], wanted, workers=1, progress=False)):
+        np.testing.assert_array_equal(episode.actions, whole[index].actions)
+        np.testing.assert_array_equal(episode.rewards, whole[index].rewards)
+    with pytest.raises(IndexError, match="outside the 13 jobs"):
+        rerun_jobs(jobs, [spec], [13], workers=1, progress=False)
+
+
 def test_lockstep_collection_draws_each_episodes_noise_from_its_own_seed(tmp_path):
     """Sampling side by side: each episode's noise is its own generator's, in run_episode's order, so the executed
     actions are the recorded means plus that noise, and the labels are the Gaussian densities of the samples."""
