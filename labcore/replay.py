@@ -146,6 +146,15 @@ def log_prob_series(episode: Episode, policy, at: str = "sampled") -> np.ndarray
         return policy.log_prob(obs, torch.as_tensor(actions, dtype=torch.float32)).numpy().astype(np.float64)
 
 
+def action_mean_series(episode: Episode, policy) -> np.ndarray:
+    """A Gaussian MLP policy's action mean ``mu(s_t)`` at every state of an episode, ``[T, act_dim]``, unclipped.
+
+    Evaluated on *another* policy's episode, it shows what the policy would command where that one went: DPO's
+    mean on the reference's states (the states its preference data came from) is where it leaves the action box.
+    """
+    return _checked_policy(policy).action_distribution(episode.observations[:-1])[0]
+
+
 def episode_series(episode: Episode, log_probs: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """The per-step series of an episode: executed action, reward, success, behaviour log-prob, and any extra log-probs."""
     series = {"action": episode.actions, "reward": episode.rewards, "success": episode.success.astype(np.float64),

@@ -38,6 +38,19 @@ def test_still_frame_grid_writes_a_jpeg(tmp_path):
         plots.still_frame_grid({"a": frames["a"][:1]}, [0, 5], "bad", display=False)
 
 
+@pytest.mark.parametrize("profile, saved", [("lab", True), ("smoke", False), ("paper", False)])
+def test_show_still_frames_keeps_the_committed_stills_to_the_lab_run(tmp_path, monkeypatch, profile, saved):
+    import labcore.paths
+
+    monkeypatch.setattr(labcore.paths, "ASSETS_DIR", tmp_path)
+    monkeypatch.setenv("LAB_PROFILE", profile)
+    frames = {"a": [np.zeros((8, 8, 3), np.uint8)] * 2}
+    assert plots.show_still_frames(frames, [0, 5], "grid", "grid.jpg") is None, "a cell ending in it shows no bytes"
+    assert (tmp_path / "figures" / "grid.jpg").exists() == saved
+    if saved:
+        assert (tmp_path / "figures" / "grid.jpg").read_bytes() == plots.still_frame_grid(frames, [0, 5], "grid", display=False)
+
+
 def test_learning_curves_draw_the_mean_over_seeds_on_each_axis():
     fig, axes = plt.subplots(1, 3)
     curve = lambda success, ret: {"env_steps": [0, 10], "queries": [0, 5], "success": success, "mean_return": ret}  # noqa: E731

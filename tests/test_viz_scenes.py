@@ -225,6 +225,30 @@ def test_method_comparison_side_by_side(tmp_path):
         assert len(rs.read_columns(path, f"series/{name}/log_prob/own_at_executed")["step"]) == 8
 
 
+def test_action_mean_series_is_a_policys_own_mean_on_its_rollout_and_anothers_mean_elsewhere(tmp_path):
+    """On a policy's own deterministic rollout its mean series is the recorded mean; on another policy's rollout it
+    is that policy's forward pass at those states, unclipped."""
+    import torch
+
+    from labcore.models import GaussianMLPPolicy, save_policy
+    from labcore.replay import action_mean_series
+
+    torch.manual_seed(1)
+    own, other = GaussianMLPPolicy(), GaussianMLPPolicy()
+    with torch.no_grad():
+        other.mean_net[-1].bias.fill_(3.0)  # a mean far outside the action box
+    out = record_comparison("metaworld/bin-picking-v3", {"own": save_policy(own, tmp_path / "own.pt")}, tmp_path / "c.rrd", goal=1,
+                            max_episode_steps=10, progress=False)
+    episode = out["own"].episode
+    np.testing.assert_allclose(action_mean_series(episode, own), episode.action_mean, rtol=0, atol=1e-6)
+    elsewhere = action_mean_series(episode, other)
+    assert elsewhere.shape == (10, 4)
+    with torch.no_grad():
+        expected = other.mean_net(torch.as_tensor(episode.observations[:-1], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(elsewhere, expected, rtol=0, atol=1e-6)
+    assert elsewhere.max() > 1.0, "unclipped"
+
+
 def test_record_command(tmp_path, capsys):
     from labcore.__main__ import main
 

@@ -123,3 +123,16 @@ def still_frame_grid(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[i
 
         show(Image(data, format="jpeg"))
     return data
+
+
+def show_still_frames(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[int], title: str, figure_name: str | None = None) -> None:
+    """:func:`still_frame_grid` shown inline, and saved as ``assets/figures/<figure_name>`` in the ``lab`` profile only.
+
+    The stills committed under ``assets/figures/`` come from the lab run (the README shows them), so a smoke or
+    paper run never overwrites them. Returns nothing, so that a cell ending in it shows the picture and no bytes.
+    """
+    from labcore.paths import ASSETS_DIR
+    from labcore.profiles import current_profile
+
+    save_as = ASSETS_DIR / "figures" / figure_name if figure_name is not None and current_profile() == "lab" else None
+    still_frame_grid(rows, steps, title, save_as)
