@@ -51,3 +51,27 @@ def test_the_course_report_dpo_epoch_takes_one_adam_step_per_minibatch():
     assert optimizer.state[report.mu_head.weight]["step"] == 3  # ceil(10 / 4) minibatches
     assert not torch.equal(report.mu_head.weight, ref.mu_head.weight)
 
+
+
+def test_ppo_seed_spread_asks_for_a_seed_before_any_work():
+    import pytest
+
+    from labcore.benchmarks.ppo_seed_spread import spread
+
+    with pytest.raises(ValueError, match="at least one PPO seed"):
+        spread("smoke", [])
+
+
+def test_the_committed_ppo_seed_spread_is_consistent_with_its_runs():
+    import json
+
+    from labcore.paths import RESULTS_DIR
+    from labcore.reproduce import SCALES
+
+    record = json.loads((RESULTS_DIR / "ppo_seed_spread_lab.json").read_text())
+    rates = [run["success_rate"] for run in record["ppo_by_seed"].values()]
+    assert record["ppo_success_min"] == min(rates) and record["ppo_success_max"] == max(rates)
+    for run in record["ppo_by_seed"].values():
+        assert run["ci95"][0] <= run["success_rate"] <= run["ci95"][1]
+        assert len(run["approx_kl_per_iteration"]) == SCALES[record["profile"]].ppo_iterations
+    assert record["command"].startswith("python -m labcore.benchmarks.ppo_seed_spread") and "/work" not in record["command"]
