@@ -52,7 +52,6 @@ def test_the_course_report_dpo_epoch_takes_one_adam_step_per_minibatch():
     assert not torch.equal(report.mu_head.weight, ref.mu_head.weight)
 
 
-
 def test_ppo_seed_spread_asks_for_a_seed_before_any_work():
     import pytest
 
