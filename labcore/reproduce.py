@@ -211,17 +211,27 @@ def train_preference_method(name: str, reference, prefs: PreferenceData, scale: 
         return train_preferences(reference, prefs.data, prefs.index, cfg, on_epoch=callbacks, progress=progress, loss_fn=loss_fn)
 
 
+def rlhf_config(scale: ReproduceScale, seed: int) -> RLHFConfig:
+    """Stage 4b's reward-model and RWR settings at ``scale``."""
+    return RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed, precision=scale.precision)
+
+
+def ppo_config(scale: ReproduceScale, seed: int) -> PPOConfig:
+    """Stage 4b's PPO settings at ``scale`` (``seed``: PPO's own, for its rollouts and minibatches)."""
+    return PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,
+                     max_episode_steps=scale.max_episode_steps)
+
+
 def train_rlhf(reference, prefs: PreferenceData, scale: ReproduceScale, env_id: str, seed: int = 0, workers: int | None = None,
                rrd_dir: str | Path | None = None, profile: str = "", progress: bool = True, live=None) -> dict:
     """Stage 4b: a Bradley-Terry reward model on every strict pair, then RWR (offline) and PPO (online) on it.
 
     Returns ``{"reward_history", "rlhf_rwr": policy, "rlhf_ppo": policy, "ppo_history"}``; ``live`` streams PPO's curves.
     """
-    rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed, precision=scale.precision)
+    rlhf_cfg = rlhf_config(scale, seed)
     reward_model, reward_history = train_reward_model(prefs.data, prefs.strict_index, rlhf_cfg, progress)
     rwr_policy, _ = rwr_finetune(reference, prefs.data, reward_model, rlhf_cfg, progress)
-    ppo_cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=seed,
-                        max_episode_steps=scale.max_episode_steps)
+    ppo_cfg = ppo_config(scale, seed)
     with closing_loggers(curve_loggers(rrd_dir, env_id, profile, "rlhf_ppo", ppo_cfg.iterations, live)) as callbacks:
         ppo_policy, ppo_history = ppo_finetune(reference, reward_model, env_id, ppo_cfg, workers, callbacks, progress)
     return {"reward_history": reward_history, "rlhf_rwr": rwr_policy, "rlhf_ppo": ppo_policy, "ppo_history": ppo_history}

@@ -18,10 +18,10 @@ import argparse
 import time
 
 from labcore.models import load_policy
-from labcore.ppo import PPOConfig, ppo_finetune
-from labcore.reproduce import (SCALES, collect_demonstrations, evaluate_method, reference_rollouts_and_pairs,
+from labcore.ppo import ppo_finetune
+from labcore.reproduce import (SCALES, collect_demonstrations, evaluate_method, ppo_config, reference_rollouts_and_pairs, rlhf_config,
                                train_reference)
-from labcore.rlhf import RLHFConfig, train_reward_model
+from labcore.rlhf import train_reward_model
 
 ENV_ID = "metaworld/bin-picking-v3"
 
@@ -43,17 +43,14 @@ def spread(profile: str, ppo_seeds: list[int], seed: int = 0, reference_path: st
     prefs = reference_rollouts_and_pairs(ENV_ID, reference, scale, seed, progress=progress)
     timings["reference_and_pairs"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    rlhf_cfg = RLHFConfig(reward_epochs=scale.epochs, rwr_epochs=scale.epochs, seed=seed, precision=scale.precision)
-    reward_model, _ = train_reward_model(prefs.data, prefs.strict_index, rlhf_cfg, progress)
+    reward_model, _ = train_reward_model(prefs.data, prefs.strict_index, rlhf_config(scale, seed), progress)
     timings["reward_model"] = time.perf_counter() - clock
     bc = evaluate_method("bc", reference, None, ENV_ID, scale, progress=progress)
     runs = {}
     for ppo_seed in ppo_seeds:
         print(f"PPO with seed {ppo_seed}", flush=True)
         clock = time.perf_counter()
-        cfg = PPOConfig(iterations=scale.ppo_iterations, episodes_per_iteration=scale.ppo_episodes, seed=ppo_seed,
-                        max_episode_steps=scale.max_episode_steps)
-        policy, history = ppo_finetune(reference, reward_model, ENV_ID, cfg, None, [], progress)
+        policy, history = ppo_finetune(reference, reward_model, ENV_ID, ppo_config(scale, ppo_seed), None, [], progress)
         entry = evaluate_method("rlhf_ppo", policy, history, ENV_ID, scale, progress=progress)
         entry["train_s"] = time.perf_counter() - clock
         runs[str(ppo_seed)] = entry
