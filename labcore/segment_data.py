@@ -78,10 +78,9 @@ def grid_segments(episodes: list[Episode], length: int, stride: int, per_episode
 
 def _values_job(args):
     from labcore.oracle import oracle_values
-    from labcore.rollouts import _env_for, _init_worker
+    from labcore.rollouts import _env_for
 
     episode, steps, gamma = args
-    _init_worker()
     return oracle_values(episode, steps, gamma, env=_env_for(episode.job.env))
 
 
@@ -97,7 +96,7 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     from labcore.progress import tqdm
 
     from labcore.oracle import regret_score
-    from labcore.rollouts import default_workers
+    from labcore.rollouts import _init_worker, default_workers, rollouts_in_this_process
 
     needed: dict[int, set[int]] = {}
     for e, s in zip(pool.episode, pool.start):
@@ -106,9 +105,11 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     payload = [(episodes[e], np.array(sorted(needed[e])), gamma) for e in order]
     workers = default_workers() if workers is None else max(1, int(workers))
     if workers == 1:
-        values = [_values_job(p) for p in tqdm(payload, desc="oracle values", disable=not progress)]
+        with rollouts_in_this_process():
+            values = [_values_job(p) for p in tqdm(payload, desc="oracle values", disable=not progress)]
     else:
-        values = map_in_workers(_values_job, payload, workers, chunksize=4, desc="oracle values", progress=progress)
+        values = map_in_workers(_values_job, payload, workers, chunksize=4, desc="oracle values", progress=progress,
+                                initializer=_init_worker)
     lookup = {(e, int(t)): float(v) for e, p, vals in zip(order, payload, values) for t, v in zip(p[1], vals)}
     value_first = np.array([lookup[(int(e), int(s))] for e, s in zip(pool.episode, pool.start)])
     value_last = np.array([lookup[(int(e), int(s) + pool.length)] for e, s in zip(pool.episode, pool.start)])
