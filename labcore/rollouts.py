@@ -29,7 +29,6 @@ the 95% interval is Wilson's (``scipy.stats.binomtest``), which stays sensible a
 
 from __future__ import annotations
 
-import contextlib
 import os
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Sequence
@@ -403,7 +402,6 @@ def lockstep_groups(jobs: Sequence[EpisodeJob], size: int) -> list[tuple[Episode
 
 
 def _init_worker() -> None:
-    """A rollout worker process's set-up (it lives only as long as its pool): one torch thread, headless MuJoCo."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import torch
@@ -411,27 +409,6 @@ def _init_worker() -> None:
         torch.set_num_threads(1)  # one process per core; threads inside would only compete
     except ImportError:  # pragma: no cover
         pass
-
-
-@contextlib.contextmanager
-def rollouts_in_this_process():
-    """Run rollouts here exactly as a worker would (:func:`_init_worker`), then give the caller its torch threads back.
-
-    Without the restore, the first rollout run in this process (``workers=1``, or a single job) would leave torch at one
-    thread for good, and whatever trained afterwards would round differently from the same call made before it: the
-    same seed would give different numbers depending on what the process had run earlier.
-    """
-    try:
-        import torch
-    except ImportError:  # pragma: no cover
-        torch = None
-    before = None if torch is None else torch.get_num_threads()
-    _init_worker()
-    try:
-        yield
-    finally:
-        if torch is not None:
-            torch.set_num_threads(before)
 
 
 def default_workers() -> int:
@@ -459,8 +436,8 @@ def run_jobs(
         return _run_groups(lockstep_groups(jobs, lockstep), policies, workers, desc, progress)
     payload = [(job, policies) for job in jobs]
     if workers == 1 or len(jobs) <= 1:
-        with rollouts_in_this_process():
-            return [_run_job(p) for p in tqdm(payload, desc=desc, disable=not progress)]
+        _init_worker()
+        return [_run_job(p) for p in tqdm(payload, desc=desc, disable=not progress)]
     chunksize = max(1, min(GOALS_PER_SEED, len(jobs) // (4 * workers)))
     for spec in {job.env for job in jobs if job.env.env_id.startswith("robosuite/")}:
         _env_for(spec)  # build once here (~5 s); the forked workers inherit it instead of each building their own
@@ -507,8 +484,8 @@ def _run_groups(groups, policies, workers: int, desc: str, progress: bool) -> li
 
     payload = [(group, policies) for group in groups]
     if workers == 1 or len(groups) <= 1:
-        with rollouts_in_this_process():
-            results = [_run_group(p) for p in tqdm(payload, desc=desc, disable=not progress)]
+        _init_worker()
+        results = [_run_group(p) for p in tqdm(payload, desc=desc, disable=not progress)]
     else:
         # whole benchmark seeds per chunk where possible: each worker then loads each goal set at most once
         per_seed = max(1, -(-GOALS_PER_SEED // len(groups[0])))

@@ -78,9 +78,10 @@ def grid_segments(episodes: list[Episode], length: int, stride: int, per_episode
 
 def _values_job(args):
     from labcore.oracle import oracle_values
-    from labcore.rollouts import _env_for
+    from labcore.rollouts import _env_for, _init_worker
 
     episode, steps, gamma = args
+    _init_worker()
     return oracle_values(episode, steps, gamma, env=_env_for(episode.job.env))
 
 
@@ -96,7 +97,7 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     from labcore.progress import tqdm
 
     from labcore.oracle import regret_score
-    from labcore.rollouts import _init_worker, default_workers, rollouts_in_this_process
+    from labcore.rollouts import default_workers
 
     needed: dict[int, set[int]] = {}
     for e, s in zip(pool.episode, pool.start):
@@ -105,11 +106,9 @@ def regret_scores(episodes: list[Episode], pool: SegmentPool, gamma: float = 0.9
     payload = [(episodes[e], np.array(sorted(needed[e])), gamma) for e in order]
     workers = default_workers() if workers is None else max(1, int(workers))
     if workers == 1:
-        with rollouts_in_this_process():
-            values = [_values_job(p) for p in tqdm(payload, desc="oracle values", disable=not progress)]
+        values = [_values_job(p) for p in tqdm(payload, desc="oracle values", disable=not progress)]
     else:
-        values = map_in_workers(_values_job, payload, workers, chunksize=4, desc="oracle values", progress=progress,
-                                initializer=_init_worker)
+        values = map_in_workers(_values_job, payload, workers, chunksize=4, desc="oracle values", progress=progress)
     lookup = {(e, int(t)): float(v) for e, p, vals in zip(order, payload, values) for t, v in zip(p[1], vals)}
     value_first = np.array([lookup[(int(e), int(s))] for e, s in zip(pool.episode, pool.start)])
     value_last = np.array([lookup[(int(e), int(s) + pool.length)] for e, s in zip(pool.episode, pool.start)])

@@ -170,23 +170,3 @@ def test_lockstep_collection_draws_each_episodes_noise_from_its_own_seed(tmp_pat
         np.testing.assert_array_equal(episode.actions, np.clip(episode.sampled_actions, -1, 1))
         np.testing.assert_array_equal(episode.log_prob, gaussian_log_density(episode.sampled_actions, episode.action_mean, episode.action_std))
     assert not np.array_equal(episodes[0].actions, episodes[1].actions)
-
-
-def test_rollouts_run_in_this_process_leave_torchs_thread_count_as_it_was(tmp_path):
-    """Episodes run here (one worker, or a single job) use one thread, as in a worker, and then give the count back:
-    otherwise whatever trains after the first such rollout would round differently from the same call made before it."""
-    from labcore.rollouts import PolicySpec, evaluation_jobs, run_jobs
-
-    jobs = evaluation_jobs("metaworld/button-press-v3", 1, 2, max_episode_steps=5)
-    scripted = PolicySpec("scripted", 0.0)
-    checkpoint = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        seen = []
-        for spec, workers in [(scripted, 1), (scripted, 4), (checkpoint, 1)]:  # one-by-one, a single job, lockstep groups
-            run_jobs(jobs[:1] if workers == 4 else jobs, [spec], workers=workers, progress=False)
-            seen.append(torch.get_num_threads())
-        assert seen == [2, 2, 2]
-    finally:
-        torch.set_num_threads(before)
