@@ -154,6 +154,24 @@ class GaussianMLPPolicy(nn.Module):
             return self._gaussian(m, actions) - torch.log(mass).sum(-1)
         return self._gaussian(mu, actions)
 
+    def label_cross_entropy(self, mu: torch.Tensor, phi_mean: torch.Tensor, phi_second: torch.Tensor) -> torch.Tensor:
+        """``-E_{a~mu_sigma}[g_theta(phi(a))]``, the parameter-dependent part of ``-E[log pi(a|s)]`` under a label ``mu_sigma``.
+
+        ``log pi(a|s) = g_theta(phi(a)) + j(a)`` with ``g_theta`` a Gaussian log-density in ``phi(a)`` (``atanh a`` for
+        the squashed policy, ``a`` otherwise; the truncated policy also subtracts its log-mass), so this needs only the
+        label's moments ``phi_mean = E[phi(a)]`` and ``phi_second = E[phi(a)^2]`` (:mod:`labcore.behaviour_labels`);
+        ``mu: [..., act_dim]`` (the mean network's output), moments ``[..., act_dim]`` -> ``[...]``. A Dirac label at
+        ``a`` gives ``-log pi(a) + j(a)``. Exact; see :func:`labcore.objectives.gaussian_cross_entropy_from_moments`.
+        """
+        from labcore.objectives import gaussian_cross_entropy_from_moments
+
+        std = torch.exp(self.log_std).expand_as(mu)
+        if self.config.truncate:
+            m = torch.tanh(mu)
+            mass = torch.special.ndtr((1 - m) / std) - torch.special.ndtr((-1 - m) / std)
+            return gaussian_cross_entropy_from_moments(m, std, phi_mean, phi_second) + torch.log(mass).sum(-1)
+        return gaussian_cross_entropy_from_moments(mu, std, phi_mean, phi_second)
+
     def _gaussian(self, mu: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         z = (x - mu) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)

@@ -13,6 +13,7 @@ These objectives know nothing of environments or datasets.
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -66,12 +67,30 @@ def cpl_loss(
     return F.softplus(-(S_w - contrastive_bias * S_l))
 
 
+BCSides = Literal["both", "preferred"]
+
+
+def bc_term(logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, sides: BCSides = "both",
+            mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None) -> torch.Tensor:
+    """The BC term of CPL+BC and PPL+BC, the one definition every trainer uses; ``[B, T]`` x 2 -> ``[B]``.
+
+    ``both`` (the released CPL+BC, ``bc_data: all``): ``-(mean_t logp_w + mean_t logp_l) / 2``, the mean negative
+    log-likelihood over every step of both segments; ``preferred``: ``-mean_t logp_w`` (the earlier return-label
+    protocol of :mod:`labcore.training`). The order of the two segments does not matter for ``both``.
+    """
+    if sides == "both":
+        return 0.5 * (_mean_nll(logp_w_steps, mask_w) + _mean_nll(logp_l_steps, mask_l))
+    if sides == "preferred":
+        return _mean_nll(logp_w_steps, mask_w)
+    raise ValueError(f"sides must be 'both' or 'preferred'; got {sides!r}.")
+
+
 def cpl_bc_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, alpha: float, bc_weight: float,
-    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
+    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None, sides: BCSides = "both",
 ) -> torch.Tensor:
-    """CPL+BC: the contrastive term with ``contrastive_bias = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
-    return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
+    """CPL+BC: the contrastive term with ``contrastive_bias = 1`` plus ``bc_weight`` times :func:`bc_term` (both segments, as released)."""
+    return cpl_loss(logp_w_steps, logp_l_steps, alpha, 1.0, mask_w, mask_l) + bc_weight * bc_term(logp_w_steps, logp_l_steps, sides, mask_w, mask_l)
 
 
 def biased_preference_loss(score_a: torch.Tensor, score_b: torch.Tensor, y: torch.Tensor, bias: float = 1.0) -> torch.Tensor:
@@ -90,8 +109,8 @@ def biased_preference_loss(score_a: torch.Tensor, score_b: torch.Tensor, y: torc
 
 
 def segment_nll(logp_a_steps: torch.Tensor, logp_b_steps: torch.Tensor) -> torch.Tensor:
-    """The BC term of CPL+BC as released (``bc_data: all``): mean negative log-likelihood over every step of *both* segments, ``[B, T]`` x 2 -> ``[B]``."""
-    return -0.5 * (logp_a_steps.mean(-1) + logp_b_steps.mean(-1))
+    """:func:`bc_term` over both segments (the released CPL+BC's ``bc_data: all``), ``[B, T]`` x 2 -> ``[B]``."""
+    return bc_term(logp_a_steps, logp_b_steps, "both")
 
 
 def lookahead_kl(kl_steps: torch.Tensor, gamma: float, horizon: int) -> torch.Tensor:
@@ -154,10 +173,11 @@ def ppl_loss(
 def ppl_bc_loss(
     logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, kl_w_steps: torch.Tensor, kl_l_steps: torch.Tensor,
     alpha: float, gamma: float, horizon: int, bc_weight: float,
-    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None,
+    mask_w: torch.Tensor | None = None, mask_l: torch.Tensor | None = None, sides: BCSides = "both",
 ) -> torch.Tensor:
-    """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``contrastive_bias = 1`` plus ``bc_weight`` times the preferred segment's mean negative log-likelihood."""
-    return ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l) + bc_weight * _mean_nll(logp_w_steps, mask_w)
+    """PPL+BC, the counterpart of CPL+BC: :func:`ppl_loss` with ``contrastive_bias = 1`` plus ``bc_weight`` times :func:`bc_term`."""
+    return (ppl_loss(logp_w_steps, logp_l_steps, kl_w_steps, kl_l_steps, alpha, gamma, horizon, 1.0, mask_w, mask_l)
+            + bc_weight * bc_term(logp_w_steps, logp_l_steps, sides, mask_w, mask_l))
 
 
 def gaussian_kl(mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor) -> torch.Tensor:
@@ -169,8 +189,68 @@ def gaussian_kl(mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std
 
 
 def kl_one_sample(logp_behaviour: torch.Tensor, logp_policy: torch.Tensor) -> torch.Tensor:
-    """One-sample estimate ``log mu(a) - log pi(a)`` at the recorded action ``a ~ mu`` (unbiased for ``KL(mu || pi)``)."""
+    """One-sample estimate ``log mu(a) - log pi(a)`` at the recorded action ``a ~ mu`` (unbiased for ``KL(mu || pi)``).
+
+    Unbiased for the *value*, but not a training signal for PPL: its pi-dependent part ``-log pi(a)`` is the same
+    whatever the label ``mu``, which only adds ``log mu(a)``, a constant of the parameters (notebook 04). Use
+    :func:`label_kl` for a KL whose gradient depends on the label.
+    """
     return logp_behaviour - logp_policy
+
+
+def gaussian_cross_entropy_from_moments(mean: torch.Tensor, std: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:
+    """``-E_{x~p}[log N(x; mean, diag(std^2))]`` from the first two moments of ``p`` per dimension; ``[..., d]`` -> ``[...]``.
+
+    ``sum_i [log std_i + log(2 pi) / 2 + (m2_i - 2 m1_i mean_i + mean_i^2) / (2 std_i^2)]`` with ``m1 = E_p[x]`` and
+    ``m2 = E_p[x^2]``: a Gaussian log-density is quadratic in ``x``, so its expectation under *any* ``p`` needs only
+    these two moments. Exact, and differentiable in ``mean`` and ``std``; a Dirac ``p`` at ``x`` (``m1 = x``,
+    ``m2 = x^2``) gives ``-log N(x; mean, std^2)``.
+    """
+    return (torch.log(std) + 0.5 * math.log(2 * math.pi) + (m2 - 2 * m1 * mean + mean.pow(2)) / (2 * std.pow(2))).sum(-1)
+
+
+def label_kl(cross_entropy: torch.Tensor, neg_entropy: torch.Tensor) -> torch.Tensor:
+    """``KL(mu || pi) = E_mu[log mu] - E_mu[log pi]``, split into its two parts; ``[...]`` x 2 -> ``[...]``.
+
+    ``cross_entropy``: the part that depends on ``pi`` (``-E_mu[g(phi(a))]`` of
+    :meth:`labcore.models.GaussianMLPPolicy.label_cross_entropy`, where ``log pi(a) = g(phi(a)) + j(a)``);
+    ``neg_entropy``: the label's constant ``E_mu[log mu(a) - j(a)]`` (:mod:`labcore.behaviour_labels`). The first carries
+    the label into the gradient; the second does not depend on the parameters at all.
+    """
+    return cross_entropy + neg_entropy
+
+
+KL_ESTIMATORS: tuple[str, ...] = ("exact", "one_sample", "offset_only", "deterministic")
+"""How PPL's per-step ``KL(mu_sigma || pi)`` is computed (:func:`ppl_kl_steps`), from the label-carrying one to none."""
+
+
+def ppl_kl_steps(estimator: str, logp_steps: torch.Tensor, log_mu_steps: torch.Tensor | None = None,
+                 cross_entropy_steps: torch.Tensor | None = None, neg_entropy_steps: torch.Tensor | None = None) -> torch.Tensor:
+    """PPL's per-step KL term under one of ``KL_ESTIMATORS``; every input ``[B, T]``, output ``[B, T]``.
+
+    =================  ===============================================  =====================================
+    estimator          ``kl_u``                                          what of the label reaches the loss
+    =================  ===============================================  =====================================
+    ``exact``          ``CE_u(pi) + NegH_u`` (:func:`label_kl`)          gradient and constant
+    ``one_sample``     ``log mu(a_u) - log pi(a_u)``                     a constant only
+    ``offset_only``    ``-log pi(a_u) + NegH_u``                         the exact KL's constant only
+    ``deterministic``  ``-log pi(a_u)``                                  nothing (PPL-deterministic)
+    =================  ===============================================  =====================================
+
+    ``exact`` and ``offset_only`` differ in exactly one term, the label-carrying cross-entropy against the
+    recorded action's ``-log pi(a_u)``; ``offset_only`` and ``deterministic`` in the label's constant alone.
+    """
+    if estimator == "deterministic":
+        return -logp_steps
+    if estimator == "one_sample":
+        if log_mu_steps is None:
+            raise ValueError("the one-sample KL needs the behaviour policies' log-densities of the recorded actions.")
+        return kl_one_sample(log_mu_steps, logp_steps)
+    if estimator in ("exact", "offset_only"):
+        if neg_entropy_steps is None or (estimator == "exact" and cross_entropy_steps is None):
+            raise ValueError(f"the {estimator!r} KL needs the labels' moments and negative entropies (labcore.behaviour_labels.with_labels).")
+        return label_kl(cross_entropy_steps, neg_entropy_steps) if estimator == "exact" else -logp_steps + neg_entropy_steps
+    raise ValueError(f"unknown KL estimator {estimator!r}; choose from {', '.join(KL_ESTIMATORS)}.")
 
 
 def ppl_deterministic_kl(actions: torch.Tensor, mu_pi: torch.Tensor, std_pi: torch.Tensor, assumed_std: float) -> torch.Tensor:

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
@@ -51,6 +52,7 @@ import numpy as np
 
 from labcore.atomic import read_json_object, write_json_atomic
 from labcore.bc import BCConfig, train_bc
+from labcore.behaviour_labels import ENTROPY_SAMPLES, QUADRATURE_NODES, phi_of, with_labels
 from labcore.calibration import MIXTURE_STD, behaviour_spec
 from labcore.models import save_policy
 from labcore.oracle import restore_check
@@ -59,15 +61,25 @@ from labcore.policies import mislocation_for
 from labcore.profiles import PROFILES
 from labcore.rollouts import PolicySpec, collection_jobs, difference_interval, evaluate, run_jobs, wilson_interval  # noqa: F401 - difference_interval: notebook 04 reads it from here
 from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
-from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
+from labcore.segment_training import KL_OF_METHOD, METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
 from labcore.training import EpisodeTensors
 
 PPL_TASKS: tuple[str, ...] = ("bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3")
 """The six Meta-World tasks of the PPL paper's offline study."""
 DATASETS: tuple[str, ...] = ("homogeneous", "heterogeneous")
-METHODS: tuple[str, ...] = ("bc", "cpl", "ppl", "ppl_deterministic", "cpl_bc", "ppl_bc", "dpo", "piql")
+METHODS: tuple[str, ...] = ("bc", "cpl", "ppl", "ppl_deterministic", "cpl_bc", "ppl_bc", "dpo", "piql", "ppl_offset_only", "ppl_one_sample")
 """BC (the common start), CPL, PPL and its label-free ablation first (the comparison the study is about), then
-CPL+BC, PPL+BC, DPO and the two-stage P-IQL."""
+CPL+BC, PPL+BC, DPO and the two-stage P-IQL, then PPL's two other ablations: the exact KL's label constant without
+its gradient (``ppl_offset_only``) and the earlier one-sample KL (``ppl_one_sample``)."""
+PPL_ABLATIONS: tuple[str, ...] = ("ppl_offset_only", "ppl_one_sample", "ppl_deterministic")
+"""The variants of PPL that each remove part of the label: its gradient, all but a one-sample constant, everything."""
+LEGACY_NAMES: dict[str, str] = {"ppl_one_sample": "ppl"}
+"""Methods whose cells were computed under another name. Until the exact KL existed, notebook 04's ``ppl`` *was* the
+one-sample estimate; those cells (protocol version 1, files renamed from ``__ppl__`` to ``__ppl_one_sample__``, their
+content untouched, so their own ``method`` field still says ``ppl``) keep their identity: :func:`protocol` writes the
+old name into the protocol of ``ppl_one_sample``, so its hash is the one they carry."""
+PLAN_ONLY_FIELDS: tuple[str, ...] = ("headline_tasks", "headline_seeds")
+""":class:`StudyScale` fields that say which cells to plan, not how a cell is computed: left out of every protocol."""
 RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
 """CPL and PPL trained on raw segment-return labels: the contrast that shows why the theory needs regret."""
 BEHAVIOUR_FAMILIES: dict[str, str] = {
@@ -122,15 +134,23 @@ class StudyScale:
     """Discount of the regret labels and of PPL."""
     policy: str = "truncated"
     """The learned policy class: ``truncated`` (a Gaussian truncated to the box) or ``squashed`` (``tanh`` of a Gaussian); see :mod:`labcore.models`."""
+    headline_tasks: tuple[str, ...] = ()
+    """Tasks whose claims carry the study (more training seeds there)."""
+    headline_seeds: int = 0
+    """Training seeds on the headline tasks (at least ``seeds``; 0: ``seeds`` everywhere)."""
+
+    def seeds_for(self, task: str) -> int:
+        """Training seeds of ``task``: ``headline_seeds`` on a headline task, else ``seeds``."""
+        return max(self.seeds, self.headline_seeds) if task in self.headline_tasks else self.seeds
 
 
 SCALES = {
     "smoke": StudyScale(tasks=("bin-picking-v3",), episodes=8, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
                         eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=()),
     "lab": StudyScale(tasks=("bin-picking-v3",), episodes=150, segments_per_episode=6, bc_epochs=30, steps=1000, eval_every=250, curve_goals=20,
-                      eval_seeds=1, seeds=1, methods=("bc", "cpl", "cpl_bc", "ppl", "ppl_deterministic"), contrast_tasks=("bin-picking-v3",)),
+                      eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_offset_only", "ppl_deterministic"), contrast_tasks=("bin-picking-v3",)),
     "paper": StudyScale(tasks=PPL_TASKS, episodes=400, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500, curve_goals=25,
-                        eval_seeds=2, seeds=3),
+                        eval_seeds=2, seeds=3, headline_tasks=("bin-picking-v3", "button-press-v3", "plate-slide-v3"), headline_seeds=5),
 }
 
 
@@ -253,18 +273,42 @@ def train_method(method: str, reference, episodes, data: EpisodeTensors, regret_
         result = train_piql(reference, episodes, data, regret_pool, cfg, evaluate_fn=curve, progress=progress)
         return result.policy, result.history, {"parameter_counts": result.config["parameter_counts"]}
     pool = return_pool if method.endswith("_return") else regret_pool
+    extra = {}
+    if KL_OF_METHOD.get(method.replace("_return", "")) in ("exact", "offset_only"):
+        data, error = with_labels(data, episodes, phi_of(reference.config), seed=0)
+        extra["label"] = {**label_protocol(reference.config), "neg_entropy_max_standard_error": error}
     result = train_on_segments(reference, data, pool, method_config(method, scale, seed), evaluate_fn=curve, progress=progress)
-    return result.policy, result.history, {}
+    return result.policy, result.history, extra
+
+
+def label_protocol(policy_config) -> dict:
+    """How the exact KL's label terms are computed (part of the protocol of the methods that read them)."""
+    return {"kl": "exact moments (labcore.behaviour_labels)", "phi": phi_of(policy_config), "entropy_samples": ENTROPY_SAMPLES,
+            "quadrature_nodes": QUADRATURE_NODES, "behaviour_family": "bounded mixture (labcore.policies.UniformMixtureScriptedPolicy)"}
 
 
 def protocol(scale: StudyScale, task: str, dataset: str, method: str) -> dict:
-    """What a cell's result depends on (its file is reused only if this matches)."""
+    """What a cell's result depends on (its file is reused only if this matches).
+
+    A method of :data:`LEGACY_NAMES` is written under its old name, so its earlier cells keep their hashes; the methods
+    whose KL reads the labels' moments add how those are computed (``label``).
+    """
+    name = LEGACY_NAMES.get(method, method)
     settings = {} if method in ("bc", "piql") else asdict(method_config(method, scale, 0))
     settings.pop("seed", None)
-    record = {"version": PROTOCOL_VERSION, "scale": asdict(replace(scale, tasks=(task,), methods=(method,), seeds=0)),
+    if settings:
+        settings["method"] = LEGACY_NAMES.get(settings["method"], settings["method"])
+    scale_record = asdict(replace(scale, tasks=(task,), methods=(name,), seeds=0))
+    for field in PLAN_ONLY_FIELDS:
+        scale_record.pop(field)
+    record = {"version": PROTOCOL_VERSION, "scale": scale_record,
               "behaviour_levels": behaviour_levels(task), "mixture_std": MIXTURE_STD, "dataset": dataset, "settings": settings}
     if behaviour_family(task) != "mixture":  # added only for the other families, so the uniform-mixture cells keep their hashes
         record["behaviour_family"] = {"family": behaviour_family(task), "mislocation": list(mislocation_for(task))}
+    if KL_OF_METHOD.get(method.replace("_return", "")) in ("exact", "offset_only"):
+        from labcore.models import GaussianMLPConfig
+
+        record["label"] = label_protocol(GaussianMLPConfig(squash=scale.policy == "squashed", truncate=scale.policy == "truncated"))
     return record
 
 
@@ -283,7 +327,7 @@ def planned_cells(scale: StudyScale, tasks=None) -> list[tuple[str, str, str, in
     cells = []
     for task in tasks:
         methods = scale.methods + (RETURN_CONTRASTS if task in scale.contrast_tasks else ())
-        for seed in range(scale.seeds):
+        for seed in range(scale.seeds_for(task)):
             for dataset in DATASETS:
                 for method in methods:
                     cells.append((task, dataset, method, seed))
@@ -383,12 +427,14 @@ def sweep_cells(profile: str, scale: StudyScale | None = None, tasks=None) -> li
 
     scale = scale or SCALES[profile]
     scale_json = json.loads(json.dumps(asdict(scale)))
+    # a dataset depends on neither the methods, the seeds nor the tasks planned beside it
+    data_scale = {k: v for k, v in scale_json.items() if k not in ("tasks", "methods", "seeds", "contrast_tasks") + PLAN_ONLY_FIELDS}
     cells = []
     planned = planned_cells(scale, tasks)
     for task, dataset in dict.fromkeys((t, d) for t, d, _, _ in planned):
         data_key = f"{task}/{dataset}/data"
         cells.append(Cell(data_key, "labcore.policy_label_study:data_cell",
-                          {"profile": profile, "task": task, "dataset": dataset, "scale": scale_json, "behaviour_levels": behaviour_levels(task),
+                          {"profile": profile, "task": task, "dataset": dataset, "scale": data_scale, "behaviour_levels": behaviour_levels(task),
                            "behaviour_family": behaviour_family(task), "mislocation": list(mislocation_for(task)), "mixture_std": MIXTURE_STD,
                            "version": PROTOCOL_VERSION},
                           file=f"data/{task}__{dataset}.json", artefacts=True, on_demand=True))
@@ -408,7 +454,8 @@ def sweep_cells(profile: str, scale: StudyScale | None = None, tasks=None) -> li
 
 
 def _scale(config: dict) -> StudyScale:
-    return StudyScale(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["scale"].items()})
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in config["scale"].items()}
+    return StudyScale(**{"tasks": (config["task"],), "seeds": 1, **fields})
 
 
 def save_prepared(prep: PreparedDataset, folder: Path) -> None:
@@ -449,7 +496,8 @@ def _record(config: dict, ev, history, stats: dict, extra: dict, timings: dict) 
     scale, task, dataset, method = _scale(config), config["task"], config["dataset"], config["method"]
     p = protocol(scale, task, dataset, method)
     return {"task": task, "dataset": dataset, "method": method, "seed": config["seed"], "profile": config["profile"],
-            "protocol_hash": protocol_hash(p), "protocol": p, "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history,
+            "protocol_hash": protocol_hash(p), "protocol": p, "kl_estimator": KL_OF_METHOD.get(method.replace("_return", "")),
+            "behaviour_family": behaviour_family(task), "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history,
             "data": stats, **extra, "timings_s": timings}
 
 
@@ -522,7 +570,158 @@ def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CE
         for cell in task.values():
             for entry in cell["methods"].values():
                 s, n = sum(r["successes"] for r in entry["per_seed"]), sum(r["episodes"] for r in entry["per_seed"])
-                entry.update(success_rate=s / n, ci95=list(wilson_interval(s, n)), episodes=n)
+                entry.update(success_rate=s / n, ci95=list(wilson_interval(s, n)), episodes=n,
+                             **seed_summary([r["success_rate"] for r in entry["per_seed"]]))
     return {"experiment": "ppl-study", "profile": profile, "scale": asdict(scale), "method_settings": METHOD_DEFAULTS,
+            "kl_estimators": KL_OF_METHOD, "behaviour_families": {t: behaviour_family(t) for t in results}, "legacy_names": LEGACY_NAMES,
             "labels": "oracle regret (scripted expert's value by state restore); return labels for the *_return contrasts",
             "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}
+
+
+def seed_interval(values, confidence: float = 0.95) -> tuple[float, float, float]:
+    """``(mean, low, high)`` over training seeds: Student's t interval of the mean of per-seed values ``[n]``.
+
+    The unit of evidence is the training seed: a cell's 100 evaluation episodes share one policy, whose success is
+    often all or nothing, so the episodes are not independent draws. With one seed the interval is ``(-inf, inf)``.
+    """
+    from scipy import stats
+
+    x = np.asarray(values, float)
+    if x.ndim != 1 or len(x) == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(f"need a non-empty list of finite per-seed values; got {values!r}.")
+    mean = float(x.mean())
+    if len(x) < 2:
+        return mean, -math.inf, math.inf
+    half = float(stats.t.ppf(0.5 + confidence / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+    return mean, mean - half, mean + half
+
+
+def seed_bootstrap_interval(values, confidence: float = 0.95, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap of the mean over training seeds (resampling seeds, not episodes)."""
+    x = np.asarray(values, float)
+    rng = np.random.default_rng([seed, len(x)])
+    means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(-1)
+    lo, hi = np.quantile(means, [0.5 - confidence / 2, 0.5 + confidence / 2])
+    return float(lo), float(hi)
+
+
+def seed_summary(rates) -> dict:
+    """Per-seed success rates -> ``seed_mean``, ``seed_ci95`` (t, clipped to [0, 1]; ``None`` with one seed),
+    ``seed_bootstrap_ci95`` and ``seeds``."""
+    mean, lo, hi = seed_interval(rates)
+    finite = math.isfinite(lo)
+    return {"seed_mean": mean, "seeds": len(rates), "seed_ci95": [max(0.0, lo), min(1.0, hi)] if finite else None,
+            "seed_bootstrap_ci95": list(seed_bootstrap_interval(rates)) if finite else None}
+
+
+def _rates_by_seed(entry: dict) -> dict[int, float]:
+    return {int(r["seed"]): float(r["success_rate"]) for r in entry["per_seed"]}
+
+
+def seed_difference(a: dict, b: dict) -> tuple[float, float, float, int]:
+    """``(mean, low, high, n)`` of ``a - b`` over the training seeds both merged entries have: paired by seed, since
+    both methods of a seed start from the same BC checkpoint (t interval of the per-seed differences)."""
+    ra, rb = _rates_by_seed(a), _rates_by_seed(b)
+    common = sorted(set(ra) & set(rb))
+    if not common:
+        raise ValueError("the two entries share no training seed.")
+    mean, lo, hi = seed_interval([ra[k] - rb[k] for k in common])
+    return mean, lo, hi, len(common)
+
+
+def seed_change(first: list[float], second: list[float], confidence: float = 0.95) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of ``mean(second) - mean(first)`` for two independent sets of per-seed values (Welch's t),
+    e.g. the per-seed PPL - CPL differences on homogeneous and on heterogeneous data."""
+    from scipy import stats
+
+    x, y = np.asarray(first, float), np.asarray(second, float)
+    d = float(y.mean() - x.mean())
+    if len(x) < 2 or len(y) < 2:
+        return d, -math.inf, math.inf
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    se = math.sqrt(vx + vy)
+    if se == 0:
+        return d, d, d
+    dof = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    half = float(stats.t.ppf(0.5 + confidence / 2, dof) * se)
+    return d, d - half, d + half
+
+
+def _paired(a: dict, b: dict) -> list[float]:
+    ra, rb = _rates_by_seed(a), _rates_by_seed(b)
+    return [ra[k] - rb[k] for k in sorted(set(ra) & set(rb))]
+
+
+BC_CEILING = 0.85
+"""BC's mean success over seeds from which a dataset leaves no room above its start (:func:`claims`)."""
+
+
+def claims(merged: dict) -> list[dict]:
+    """The study's claims, each judged on training seeds: a list of ``{"claim", "task", "dataset", "holds", "evidence"}``.
+
+    ``holds`` is ``True`` or ``False`` where every cell the claim needs exists with at least two common seeds, ``None``
+    where it cannot be judged yet (the evidence names what is missing). A difference "holds" when the lower end of its
+    seed-level 95% interval (paired t over seeds) lies above zero. The claims, per task and dataset:
+
+    * ``label_acts``: PPL beats each of its ablations (offset-only, one-sample, deterministic);
+    * ``one_sample_beats_deterministic``: the earlier "the label helps" comparison, which the one-sample KL can win only
+      through a constant of the parameters;
+    * ``ppl_beats_cpl``, ``cpl_beats_bc``, ``ppl_beats_bc``;
+    * ``dpo_below_bc``: DPO ends below its BC start;
+    * per task, ``gap_grows``: PPL - CPL grows from homogeneous to heterogeneous data (Welch over seeds).
+
+    A dataset whose BC start succeeds on average over its seeds at least :data:`BC_CEILING` of the time (door
+    opening's clones) cannot show what a method adds: its claims are not judged, and the evidence says why.
+    """
+    out: list[dict] = []
+
+    def judge(claim, task, dataset, entries: dict, a: str, b: str, sign: int = 1):
+        if a not in entries or b not in entries:
+            missing = [m for m in (a, b) if m not in entries]
+            return {"claim": claim, "task": task, "dataset": dataset, "holds": None, "evidence": f"no cells yet for {', '.join(missing)}"}
+        diffs = [sign * d for d in _paired(entries[a], entries[b])]
+        if len(diffs) < 2:
+            return {"claim": claim, "task": task, "dataset": dataset, "holds": None, "evidence": f"{len(diffs)} common seed(s); need 2"}
+        mean, lo, hi = seed_interval(diffs)
+        what = f"{a} - {b}" if sign == 1 else f"{b} - {a}"
+        return {"claim": claim, "task": task, "dataset": dataset, "holds": bool(lo > 0), "mean": mean, "ci95": [lo, hi], "seeds": len(diffs),
+                "evidence": f"{what} = {mean:+.1%} (seed-level 95% {lo:+.1%} to {hi:+.1%}, {len(diffs)} seeds)"}
+
+    ceiling: set[tuple[str, str]] = set()
+    for task, cells in merged["tasks"].items():
+        for dataset, cell in cells.items():
+            m = cell["methods"]
+            bc = seed_summary([r["success_rate"] for r in m["bc"]["per_seed"]]) if "bc" in m else None
+            if bc is not None and bc["seed_mean"] >= BC_CEILING:
+                ceiling.add((task, dataset))
+                for claim in ("label_acts", "one_sample_beats_deterministic", "ppl_beats_cpl", "cpl_beats_bc", "ppl_beats_bc", "dpo_below_bc"):
+                    out.append({"claim": claim, "task": task, "dataset": dataset, "holds": None,
+                                "evidence": f"BC at the ceiling ({bc['seed_mean']:.0%} over {bc['seeds']} seeds): no room to show what a method adds"})
+                continue
+            parts = [judge("label_acts", task, dataset, m, "ppl", other) for other in PPL_ABLATIONS]
+            known = [p for p in parts if p["holds"] is not None]
+            holds = None if len(known) < len(parts) else all(p["holds"] for p in parts)
+            out.append({"claim": "label_acts", "task": task, "dataset": dataset, "holds": holds,
+                        "evidence": "; ".join(p["evidence"] for p in parts)})
+            out.append(judge("one_sample_beats_deterministic", task, dataset, m, "ppl_one_sample", "ppl_deterministic"))
+            out.append(judge("ppl_beats_cpl", task, dataset, m, "ppl", "cpl"))
+            out.append(judge("cpl_beats_bc", task, dataset, m, "cpl", "bc"))
+            out.append(judge("ppl_beats_bc", task, dataset, m, "ppl", "bc"))
+            out.append(judge("dpo_below_bc", task, dataset, m, "dpo", "bc", sign=-1))
+        if any((task, d) in ceiling for d in cells):
+            out.append({"claim": "gap_grows", "task": task, "dataset": "both", "holds": None, "evidence": "BC at the ceiling on a dataset"})
+            continue
+        if set(cells) == set(DATASETS) and all({"ppl", "cpl"} <= set(cells[d]["methods"]) for d in DATASETS):
+            hom, het = (_paired(cells[d]["methods"]["ppl"], cells[d]["methods"]["cpl"]) for d in DATASETS)
+            if min(len(hom), len(het)) >= 2:
+                d, lo, hi = seed_change(hom, het)
+                out.append({"claim": "gap_grows", "task": task, "dataset": "both", "holds": bool(lo > 0), "mean": d, "ci95": [lo, hi],
+                            "evidence": f"(PPL - CPL) heterogeneous minus homogeneous = {d:+.1%} (seed-level 95% {lo:+.1%} to {hi:+.1%})"})
+                continue
+        out.append({"claim": "gap_grows", "task": task, "dataset": "both", "holds": None, "evidence": "PPL and CPL cells on both datasets needed"})
+    return out
+
+
+def claim_table(found: list[dict], claim: str) -> dict[tuple[str, str], bool | None]:
+    """``(task, dataset) -> holds`` of one claim from :func:`claims`."""
+    return {(c["task"], c["dataset"]): c["holds"] for c in found if c["claim"] == claim}

@@ -8,27 +8,33 @@ with a linear warm-up, and periodic evaluation of the deterministic policy
 (a success curve, not one final number). Every method scores both segments of
 a pair and goes through :func:`labcore.objectives.biased_preference_loss`:
 
-===================  =================================================================  ====  ===========
-method               segment score ``S(sigma)``                                         bias  BC term
-===================  =================================================================  ====  ===========
-``cpl``              ``alpha sum_t log pi(a_t|s_t)``                                     0.5   --
-``cpl_bc``           the same                                                            1     both sides
-``ppl``              ``sum_t gamma^t alpha [log pi(a_t|s_t) - sum_k gamma^k KL_{t+k}]``   0.5   --
-``ppl_bc``           the same                                                            1     both sides
-``ppl_deterministic`` PPL's score with the label replaced by a Dirac at each action       0.5   --
-``dpo``              ``beta (mean_t log pi - mean_t log pi_ref)``                         1     --
-===================  =================================================================  ====  ===========
+=====================  ==============================================================  ===========  ==========
+method                 segment score ``S(sigma)``                                      KL estimator BC term
+=====================  ==============================================================  ===========  ==========
+``cpl``                ``alpha sum_t log pi(a_t|s_t)``                                 --           --
+``cpl_bc``             the same, bias 1                                                --           both sides
+``ppl``                ``sum_t gamma^t alpha [log pi(a_t|s_t) - sum_k gamma^k KL_{t+k}]``  exact        --
+``ppl_bc``             the same, bias 1                                                exact        both sides
+``ppl_offset_only``    PPL's score with only the exact KL's label constant             offset_only  --
+``ppl_one_sample``     PPL's score with ``KL = log mu(a) - log pi(a)`` at the action    one_sample   --
+``ppl_deterministic``  PPL's score with the label replaced by a Dirac at each action    deterministic --
+``dpo``                ``beta (mean_t log pi - mean_t log pi_ref)``                    --           --
+=====================  ==============================================================  ===========  ==========
 
 Log-probabilities are the exact densities of the **executed** actions under
 a bounded policy (:class:`labcore.models.BoundedGaussianMLPPolicy`: truncated
 to the action box, or squashed by ``tanh``), the same convention as the
-behaviour policies' labels. PPL's KL of the
-behaviour policy ``mu_sigma`` from ``pi`` at a step is the one-sample estimate
-``log mu_sigma(a) - log pi(a)`` at the recorded action (unbiased; the mixture
-behaviour policies have no closed-form KL to the learned policy); the
-deterministic ablation assumes ``mu_sigma`` is a Dirac at ``a``, whose
-(infinite) log-density is the same for every segment and drops out, leaving
-``-log pi(a)``. The policy's log std stays as BC left it.
+behaviour policies' labels. PPL's KL of the behaviour policy ``mu_sigma`` from
+``pi`` at a step is computed by :func:`labcore.objectives.ppl_kl_steps`: ``exact``
+is the KL between the two distributions, from the label's moments
+(:mod:`labcore.behaviour_labels`), so its gradient depends on the label; the
+other three are the ablations that remove the label's gradient
+(``offset_only``), keep only a one-sample constant (``one_sample``, the
+earlier estimate, whose label never reached the gradient), or drop the label
+altogether (``deterministic``). The BC term is :func:`labcore.objectives.bc_term`
+over both segments, the one definition :func:`labcore.objectives.cpl_bc_loss`
+and :func:`labcore.objectives.ppl_bc_loss` use too. The policy's log std stays
+as BC left it.
 """
 
 from __future__ import annotations
@@ -48,7 +54,10 @@ from labcore.models import GaussianMLPPolicy
 from labcore.segment_data import SegmentPool, dense_batch, sparse_comparisons
 from labcore.training import EpisodeTensors, TrainingResult, gather_windows
 
-SEGMENT_METHODS: tuple[str, ...] = ("cpl", "cpl_bc", "ppl", "ppl_bc", "ppl_deterministic", "dpo")
+SEGMENT_METHODS: tuple[str, ...] = ("cpl", "cpl_bc", "ppl", "ppl_bc", "ppl_offset_only", "ppl_one_sample", "ppl_deterministic", "dpo")
+KL_OF_METHOD: dict[str, str] = {"ppl": "exact", "ppl_bc": "exact", "ppl_offset_only": "offset_only", "ppl_one_sample": "one_sample",
+                                "ppl_deterministic": "deterministic"}
+"""The KL estimator (:data:`labcore.objectives.KL_ESTIMATORS`) of each PPL-family method."""
 FEEDBACK: tuple[str, ...] = ("dense", "sparse")
 
 
@@ -104,17 +113,24 @@ class SegmentTrainingConfig:
             raise ValueError("steps and batch_size must be at least 1.")
 
 
+PPL_BIAS = 0.5
+"""The conservative bias of PPL and its ablations: CPL's, so that only the score differs from CPL (the lab-scale
+sweep of notebook 04, :func:`labcore.policy_label_study.setting_sweep`, compares it with the paper's plain
+Bradley-Terry form, bias 1)."""
+
 METHOD_DEFAULTS: dict[str, dict] = {
     "cpl": dict(method="cpl", alpha=0.1, contrastive_bias=0.5),
     "cpl_bc": dict(method="cpl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0),
-    "ppl": dict(method="ppl", alpha=0.1, contrastive_bias=0.5, gamma=0.99, horizon=1),
+    "ppl": dict(method="ppl", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
     "ppl_bc": dict(method="ppl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0, gamma=0.99, horizon=1),
-    "ppl_deterministic": dict(method="ppl_deterministic", alpha=0.1, contrastive_bias=0.5, gamma=0.99, horizon=1),
+    "ppl_offset_only": dict(method="ppl_offset_only", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "ppl_one_sample": dict(method="ppl_one_sample", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "ppl_deterministic": dict(method="ppl_deterministic", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
     "dpo": dict(method="dpo", beta=0.01, contrastive_bias=1.0),
 }
 """CPL and CPL+BC as the official configs set them (alpha 0.1; bias 0.5, or bias 1 with a BC term over both
-segments); PPL and PPL+BC with the same alpha, bias and BC term, so that only the score differs; DPO as in
-notebook 03."""
+segments); the PPL family with the same alpha and one bias, :data:`PPL_BIAS`, so that PPL and its three ablations
+differ only in the KL term and PPL and CPL only in the score; DPO as in notebook 03."""
 
 
 def learning_rate_factor(step: int, cfg: SegmentTrainingConfig) -> float:
@@ -135,17 +151,47 @@ def segment_scores(
     """Scores ``S [b]`` and per-step log-probs ``[b, length]`` of segments ``(episodes[b], start[b])``."""
     obs = gather_windows(data.obs, episodes, start, length)
     actions = gather_windows(data.actions, episodes, start, length)
-    logp = policy.log_prob(obs, actions)
+    mu = policy.mean(obs)
+    logp = policy.log_prob_given_mean(mu, actions)  # the same arithmetic as policy.log_prob(obs, actions), one forward pass
     m = cfg.method
     if m in ("cpl", "cpl_bc"):
         return cfg.alpha * logp.sum(-1), logp
     if m == "dpo":
         ref = gather_windows(ref_logp, episodes, start, length)
         return cfg.beta * (logp.mean(-1) - ref.mean(-1)), logp
-    if m in ("ppl", "ppl_bc"):
-        kl = obj.kl_one_sample(gather_windows(data.behaviour_log_prob, episodes, start, length), logp)
-        return obj.ppl_score(logp, kl, cfg.alpha, cfg.gamma, cfg.horizon), logp
-    return obj.ppl_deterministic_score(logp, cfg.alpha, cfg.gamma, cfg.horizon), logp
+    kl = ppl_kl(policy, data, episodes, start, length, mu, logp, KL_OF_METHOD[m])
+    return obj.ppl_score(logp, kl, cfg.alpha, cfg.gamma, cfg.horizon), logp
+
+
+def ppl_kl(policy: GaussianMLPPolicy, data: EpisodeTensors, episodes: torch.Tensor, start: torch.Tensor, length: int, mu: torch.Tensor,
+           logp: torch.Tensor, estimator: str) -> torch.Tensor:
+    """PPL's per-step KL of the segments' labels from ``policy``, ``[b, length]``, under ``estimator``
+    (:func:`labcore.objectives.ppl_kl_steps`); ``mu [b, length, act_dim]`` (the mean network's output), ``logp [b, length]``."""
+    window = functools.partial(gather_windows, episodes=episodes, start=start, length=length)
+    if estimator == "deterministic":
+        return obj.ppl_kl_steps(estimator, logp)
+    if estimator == "one_sample":
+        return obj.ppl_kl_steps(estimator, logp, log_mu_steps=window(data.behaviour_log_prob))
+    neg = window(data.label_neg_entropy)
+    if estimator == "offset_only":
+        return obj.ppl_kl_steps(estimator, logp, neg_entropy_steps=neg)
+    cross = policy.label_cross_entropy(mu, window(data.label_phi_mean), window(data.label_phi_second))
+    return obj.ppl_kl_steps(estimator, logp, cross_entropy_steps=cross, neg_entropy_steps=neg)
+
+
+def check_labels(policy: GaussianMLPPolicy, data: EpisodeTensors, method: str) -> None:
+    """Refuse to train a method on data that lack what its KL needs (or carry label moments of another policy class)."""
+    from labcore.behaviour_labels import phi_of
+
+    estimator = KL_OF_METHOD.get(method)
+    if estimator == "one_sample" and data.behaviour_log_prob is None:
+        raise ValueError(f"{method} needs the behaviour policies' log-densities (EpisodeTensors.behaviour_log_prob).")
+    if estimator in ("exact", "offset_only"):
+        if data.label_neg_entropy is None or data.label_phi_mean is None:
+            raise ValueError(f"{method} needs the policy labels' moments: pass labcore.behaviour_labels.with_labels(data, episodes, phi)[0].")
+        if data.label_phi != phi_of(policy.config):
+            raise ValueError(f"the label moments are of phi = {data.label_phi!r}, but this policy needs {phi_of(policy.config)!r}; "
+                             "make them again with with_labels(data, episodes, phi_of(policy.config)).")
 
 
 def pair_batch_loss(policy, data, pool: SegmentPool, a: np.ndarray, b: np.ndarray, y: np.ndarray, cfg: SegmentTrainingConfig,
@@ -160,12 +206,12 @@ def pair_batch_loss(policy, data, pool: SegmentPool, a: np.ndarray, b: np.ndarra
     target = torch.as_tensor(y, dtype=scores.dtype)
     loss = obj.biased_preference_loss(s_a, s_b, target, cfg.contrastive_bias)
     if cfg.bc_weight:
-        loss = loss + cfg.bc_weight * obj.segment_nll(lp_a, lp_b)
+        loss = loss + cfg.bc_weight * obj.bc_term(lp_a, lp_b, "both")
     with torch.no_grad():
         strict = target != 0.5
         correct = ((s_a > s_b) == (target > 0.5)).float()
         chosen = torch.where(target > 0.5, lp_a.mean(-1), lp_b.mean(-1))
-    return {"loss": loss, "correct": correct, "strict": strict.float(), "logp_chosen": chosen}
+    return {"loss": loss, "correct": correct, "strict": strict.float(), "logp_chosen": chosen, "scores": scores}
 
 
 def train_on_segments(
@@ -180,8 +226,7 @@ def train_on_segments(
     """
     from labcore.progress import tqdm
 
-    if data.behaviour_log_prob is None and cfg.method in ("ppl", "ppl_bc"):
-        raise ValueError("PPL needs the behaviour policies' log-densities (EpisodeTensors.behaviour_log_prob).")
+    check_labels(start_policy, data, cfg.method)
     keep_freed_memory()
     torch.manual_seed(cfg.seed)
     policy = copy.deepcopy(start_policy).train()

@@ -60,6 +60,14 @@ class EpisodeTensors:
     """``[N, T]``."""
     behaviour_log_prob: torch.Tensor | None = None
     """``log mu(a_t | s_t)`` of the recorded action under its behaviour policy (the policy label's density), ``[N, T]``."""
+    label_phi_mean: torch.Tensor | None = None
+    """``E_mu[phi(a)]`` under each step's policy label, ``[N, T, act_dim]`` (:func:`labcore.behaviour_labels.with_labels`)."""
+    label_phi_second: torch.Tensor | None = None
+    """``E_mu[phi(a)^2]`` under each step's policy label, ``[N, T, act_dim]``."""
+    label_neg_entropy: torch.Tensor | None = None
+    """The label's constant ``E_mu[log mu(a) - j(a)]`` of PPL's exact KL, ``[N, T]``."""
+    label_phi: str | None = None
+    """The statistic the label moments are of: ``identity`` (truncated policies) or ``atanh`` (squashed ones)."""
 
     @staticmethod
     def from_episodes(episodes: list[Episode]) -> "EpisodeTensors":
@@ -265,7 +273,7 @@ def pair_losses(
     elif loss_fn is not None:
         raise ValueError(f"loss_fn replaces DPO-family losses only; method {m!r} has its own.")
     elif m in ("cpl", "cpl_bc"):
-        loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.contrastive_bias, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml)
+        loss = obj.cpl_loss(lw, ll, cfg.alpha, cfg.contrastive_bias, mw, ml) if m == "cpl" else obj.cpl_bc_loss(lw, ll, cfg.alpha, cfg.bc_weight, mw, ml, sides="preferred")
         score_gap = (lw * mw).sum(-1) - (ll * ml).sum(-1)
     else:
         std = torch.exp(policy.log_std).expand_as(mu)
@@ -274,7 +282,8 @@ def pair_losses(
         else:
             kl = obj.ppl_deterministic_kl(actions, mu, std, cfg.assumed_std)
         if m == "ppl_bc":
-            loss = obj.ppl_bc_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.bc_weight, mw, ml)
+            # this earlier protocol (notebooks 02 and 05) put the BC term on the preferred episode only
+            loss = obj.ppl_bc_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.bc_weight, mw, ml, sides="preferred")
         else:
             loss = obj.ppl_loss(lw, ll, kl[:b], kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, cfg.contrastive_bias, mw, ml)
         score_gap = obj.ppl_score(lw, kl[:b], cfg.alpha, cfg.gamma, cfg.horizon, mw) - obj.ppl_score(ll, kl[b:], cfg.alpha, cfg.gamma, cfg.horizon, ml)

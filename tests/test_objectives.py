@@ -42,8 +42,14 @@ def test_cpl_hand_value_and_mask():
     assert obj.cpl_loss(w, l, alpha=0.1, contrastive_bias=0.5).item() == pytest.approx(math.log1p(math.exp(0.1)))
     mask = t(1.0, 0.0)[None]
     assert obj.cpl_loss(w, l, 0.1, 0.5, mask, mask).item() == pytest.approx(math.log1p(math.exp(-(-0.1 - 0.5 * -0.3))))
+    # CPL+BC as released: the BC term is the mean NLL over both segments, (1.5 + 2.0) / 2
     bc = obj.cpl_bc_loss(w, l, alpha=0.1, bc_weight=2.0)
-    assert bc.item() == pytest.approx(math.log1p(math.exp(-(-0.3 + 0.4))) + 2.0 * 1.5)
+    assert bc.item() == pytest.approx(math.log1p(math.exp(-(-0.3 + 0.4))) + 2.0 * 1.75)
+    preferred = obj.cpl_bc_loss(w, l, alpha=0.1, bc_weight=2.0, sides="preferred")
+    assert preferred.item() == pytest.approx(math.log1p(math.exp(-(-0.3 + 0.4))) + 2.0 * 1.5)
+    assert torch.equal(obj.segment_nll(w, l), obj.bc_term(w, l, "both"))
+    with pytest.raises(ValueError, match="sides"):
+        obj.bc_term(w, l, "winner")
 
 
 def test_lookahead_and_ppl_hand_value():

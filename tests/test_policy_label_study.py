@@ -243,7 +243,9 @@ def small_study_data():
     for i, ep in enumerate(episodes):
         ep.episode_id = i
     pool = grid_segments(episodes, 32, 16, None, np.random.default_rng(0))
-    return episodes, pool, EpisodeTensors.from_episodes(episodes)
+    from labcore.behaviour_labels import with_labels
+
+    return episodes, pool, with_labels(EpisodeTensors.from_episodes(episodes), episodes, "identity")[0]
 
 
 @pytest.mark.parametrize("method", list(METHOD_DEFAULTS))
@@ -386,3 +388,73 @@ def test_label_diagnostics_keep_the_entries_of_datasets_made_on_other_machines(t
     record = json.loads(out.read_text())
     assert record["datasets"] == {"sweep-into-v3__homogeneous": earlier}
     assert len(record["missing"]) == 11 and "sweep-into-v3__homogeneous" not in record["missing"]
+
+
+def test_every_committed_paper_cell_is_current_and_the_one_sample_cells_keep_their_identity():
+    """Moving code or renaming methods must not make committed results stale: every cell file under the paper folder
+    counts as done, the ``ppl_one_sample`` files carry the hash of the protocol the method has today."""
+    scale = study.SCALES["paper"]
+    merged = study.merge_cells("paper", scale)
+    done = set()
+    for task, cells in merged["tasks"].items():
+        for dataset, cell in cells.items():
+            for method, entry in cell["methods"].items():
+                done |= {f"{task}__{dataset}__{method}__seed{r['seed']}.json" for r in entry["per_seed"]}
+    files = {p.name for p in (study.CELL_DIR / "paper").glob("*.json")}
+    assert files and files == done, f"stale or unplanned cell files: {sorted(files ^ done)[:5]}"
+    one_sample = json.loads((study.CELL_DIR / "paper" / "bin-picking-v3__heterogeneous__ppl_one_sample__seed0.json").read_text())
+    assert one_sample["protocol_hash"] == study.protocol_hash(study.protocol(scale, "bin-picking-v3", "heterogeneous", "ppl_one_sample"))
+    assert one_sample["protocol"]["settings"]["method"] == "ppl", "the legacy name is part of the old identity"
+    exact = study.protocol(scale, "bin-picking-v3", "heterogeneous", "ppl")
+    assert exact["label"]["kl"].startswith("exact") and study.protocol_hash(exact) != one_sample["protocol_hash"]
+
+
+def test_seed_level_intervals_against_hand_values():
+    from scipy import stats
+
+    mean, lo, hi = study.seed_interval([0.2, 0.5, 0.8])
+    half = stats.t.ppf(0.975, 2) * 0.3 / math.sqrt(3)
+    assert (mean, lo, hi) == pytest.approx((0.5, 0.5 - half, 0.5 + half))
+    assert study.seed_interval([0.4])[1:] == (-math.inf, math.inf)
+    summary = study.seed_summary([0.0, 1.0, 1.0])
+    assert summary["seed_ci95"][0] == 0.0 and summary["seed_ci95"][1] == 1.0 and summary["seeds"] == 3
+    assert study.seed_summary([0.3])["seed_ci95"] is None
+    assert study.seed_bootstrap_interval([0.1, 0.9, 0.5]) == study.seed_bootstrap_interval([0.1, 0.9, 0.5]), "seeded"
+    entry = lambda rates, seeds=None: {"per_seed": [{"seed": s, "success_rate": r} for s, r in zip(seeds or range(len(rates)), rates)]}  # noqa: E731
+    d, lo, hi, n = study.seed_difference(entry([0.9, 0.8, 1.0]), entry([0.5, 0.6, 0.4, 0.0]))
+    assert n == 3 and d == pytest.approx(0.4) and lo < d < hi
+    with pytest.raises(ValueError, match="no training seed"):
+        study.seed_difference(entry([0.5], [0]), entry([0.5], [1]))
+    # Welch by hand: means 0.1 and 0.4, variances 0.01 and 0.04 over three seeds each
+    d, lo, hi = study.seed_change([0.0, 0.1, 0.2], [0.2, 0.4, 0.6])
+    se = math.sqrt(0.01 / 3 + 0.04 / 3)
+    dof = (0.01 / 3 + 0.04 / 3) ** 2 / ((0.01 / 3) ** 2 / 2 + (0.04 / 3) ** 2 / 2)
+    assert (d, hi - d) == pytest.approx((0.3, stats.t.ppf(0.975, dof) * se))
+
+
+def _merged(methods_by_dataset):
+    def entry(rates):
+        return {"per_seed": [{"seed": s, "success_rate": r} for s, r in enumerate(rates)]}
+    return {"tasks": {"t": {d: {"methods": {m: entry(r) for m, r in ms.items()}} for d, ms in methods_by_dataset.items()}}}
+
+
+def test_claims_judge_on_seeds_and_say_when_they_cannot():
+    strong = {"ppl": [0.9, 0.95, 1.0], "ppl_offset_only": [0.5, 0.55, 0.6], "ppl_one_sample": [0.4, 0.5, 0.45],
+              "ppl_deterministic": [0.3, 0.3, 0.35], "cpl": [0.5, 0.4, 0.6], "bc": [0.2, 0.3, 0.25], "dpo": [0.0, 0.0, 0.05]}
+    found = study.claims(_merged({"homogeneous": {**strong, "ppl": [0.5, 0.45, 0.6]}, "heterogeneous": strong}))
+    table = lambda name: study.claim_table(found, name)  # noqa: E731
+    assert table("label_acts")[("t", "heterogeneous")] is True and table("label_acts")[("t", "homogeneous")] is False
+    assert table("dpo_below_bc")[("t", "heterogeneous")] is True and table("ppl_beats_cpl")[("t", "heterogeneous")] is True
+    assert table("gap_grows")[("t", "both")] is True
+    # all-or-nothing seeds: 100 / 0 / 100 against 0 / 0 / 0 is a big pooled gap, but not one the seeds support
+    flaky = study.claims(_merged({"heterogeneous": {"ppl": [1.0, 0.0, 1.0], "cpl": [0.0, 0.0, 0.0]}}))
+    assert study.claim_table(flaky, "ppl_beats_cpl")[("t", "heterogeneous")] is False
+    missing = study.claims(_merged({"heterogeneous": {"ppl": [1.0, 0.9], "cpl": [0.1, 0.2]}}))
+    assert study.claim_table(missing, "label_acts")[("t", "heterogeneous")] is None
+    assert study.claim_table(missing, "gap_grows")[("t", "both")] is None
+    assert "no cells yet" in next(c for c in missing if c["claim"] == "dpo_below_bc")["evidence"]
+    # a BC start at the ceiling leaves nothing to judge
+    high = study.claims(_merged({"homogeneous": {**strong, "bc": [0.9, 0.95, 0.92]}, "heterogeneous": strong}))
+    assert study.claim_table(high, "label_acts")[("t", "homogeneous")] is None
+    assert "ceiling" in next(c for c in high if c["claim"] == "ppl_beats_cpl" and c["dataset"] == "homogeneous")["evidence"]
+    assert study.claim_table(high, "gap_grows")[("t", "both")] is None

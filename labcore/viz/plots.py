@@ -19,6 +19,7 @@ METHOD_NAMES: dict[str, str] = {
     "bc": "BC", "dpo": "DPO", "dpop_outside": "DPOP, outside", "dpop_inside": "DPOP, inside",
     "rlhf_rwr": "RLHF + RWR", "rlhf_ppo": "RLHF + PPO",
     "cpl": "CPL", "cpl_bc": "CPL+BC", "ppl": "PPL", "ppl_bc": "PPL+BC", "ppl_deterministic": "PPL-det.", "piql": "P-IQL",
+    "ppl_offset_only": "PPL offset-only", "ppl_one_sample": "PPL one-sample",
     "cpl_return": "CPL (return labels)", "ppl_return": "PPL (return labels)", "pebble": "PEBBLE",
 }
 """Display name of every method key the lab uses."""
@@ -27,6 +28,7 @@ METHOD_COLOURS: dict[str, str] = {
     "bc": "#3d405b", "dpo": "#e07a5f", "dpop_outside": "#81b29a", "dpop_inside": "#52796f",
     "rlhf_rwr": "#f2cc8f", "rlhf_ppo": "#f4a261",
     "cpl": "#e07a5f", "cpl_bc": "#f2cc8f", "ppl": "#81b29a", "ppl_bc": "#2a9d8f", "ppl_deterministic": "#a8dadc",
+    "ppl_offset_only": "#588157", "ppl_one_sample": "#b5c99a",
     "piql": "#6d597a", "cpl_return": "#f4a9a0", "ppl_return": "#cfe8d5", "pebble": "#6c757d",
 }
 """Colour of every method key (CPL's family warm, PPL's green, BC dark)."""
