@@ -496,9 +496,16 @@ def _record(config: dict, ev, history, stats: dict, extra: dict, timings: dict) 
     scale, task, dataset, method = _scale(config), config["task"], config["dataset"], config["method"]
     p = protocol(scale, task, dataset, method)
     return {"task": task, "dataset": dataset, "method": method, "seed": config["seed"], "profile": config["profile"],
-            "protocol_hash": protocol_hash(p), "protocol": p, "kl_estimator": KL_OF_METHOD.get(method.replace("_return", "")),
-            "behaviour_family": behaviour_family(task), "successes": int(ev.successes.sum()), **ev.as_dict(), "curve": history,
-            "data": stats, **extra, "timings_s": timings}
+            "protocol_hash": protocol_hash(p), "protocol": p, **_method_fields(method, task), "successes": int(ev.successes.sum()),
+            **ev.as_dict(), "curve": history, "data": stats, **extra, "timings_s": timings}
+
+
+def _method_fields(method: str, task: str) -> dict:
+    """Which KL estimator and behaviour family made a method cell. A BC record gets neither: every method cell records
+    its BC's result fingerprint, and a BC remade by the same code must keep it."""
+    if method == "bc":
+        return {}
+    return {"kl_estimator": KL_OF_METHOD.get(method.replace("_return", "")), "behaviour_family": behaviour_family(task)}
 
 
 def bc_cell(config: dict, context) -> dict:

@@ -8,18 +8,18 @@ with a linear warm-up, and periodic evaluation of the deterministic policy
 (a success curve, not one final number). Every method scores both segments of
 a pair and goes through :func:`labcore.objectives.biased_preference_loss`:
 
-=====================  ==============================================================  ===========  ==========
-method                 segment score ``S(sigma)``                                      KL estimator BC term
-=====================  ==============================================================  ===========  ==========
-``cpl``                ``alpha sum_t log pi(a_t|s_t)``                                 --           --
-``cpl_bc``             the same, bias 1                                                --           both sides
-``ppl``                ``sum_t gamma^t alpha [log pi(a_t|s_t) - sum_k gamma^k KL_{t+k}]``  exact        --
-``ppl_bc``             the same, bias 1                                                exact        both sides
-``ppl_offset_only``    PPL's score with only the exact KL's label constant             offset_only  --
-``ppl_one_sample``     PPL's score with ``KL = log mu(a) - log pi(a)`` at the action    one_sample   --
-``ppl_deterministic``  PPL's score with the label replaced by a Dirac at each action    deterministic --
-``dpo``                ``beta (mean_t log pi - mean_t log pi_ref)``                    --           --
-=====================  ==============================================================  ===========  ==========
+=====================  ==================================================================  =============  ====  ==========
+method                 segment score ``S(sigma)``                                          KL estimator   bias  BC term
+=====================  ==================================================================  =============  ====  ==========
+``cpl``                ``alpha sum_t log pi(a_t|s_t)``                                     --             0.5   --
+``cpl_bc``             the same                                                            --             1     both sides
+``ppl``                ``sum_t gamma^t alpha [log pi(a_t|s_t) - sum_k gamma^k KL_{t+k}]``  exact          0.5   --
+``ppl_bc``             the same                                                            exact          1     both sides
+``ppl_offset_only``    PPL's score, the label's constant without its gradient              offset_only    0.5   --
+``ppl_one_sample``     PPL's score, ``KL = log mu(a) - log pi(a)`` at the action           one_sample     0.5   --
+``ppl_deterministic``  PPL's score, the label a Dirac at each action                       deterministic  0.5   --
+``dpo``                ``beta (mean_t log pi - mean_t log pi_ref)``                        --             1     --
+=====================  ==================================================================  =============  ====  ==========
 
 Log-probabilities are the exact densities of the **executed** actions under
 a bounded policy (:class:`labcore.models.BoundedGaussianMLPPolicy`: truncated
@@ -115,8 +115,8 @@ class SegmentTrainingConfig:
 
 PPL_BIAS = 0.5
 """The conservative bias of PPL and its ablations: CPL's, so that only the score differs from CPL (the lab-scale
-sweep of notebook 04, :func:`labcore.policy_label_study.setting_sweep`, compares it with the paper's plain
-Bradley-Terry form, bias 1)."""
+sweep of notebook 04, :mod:`labcore.benchmarks.ppl_settings`, compares it with the paper's plain Bradley-Terry form, bias 1, which ends
+below its BC start at every alpha tried)."""
 
 METHOD_DEFAULTS: dict[str, dict] = {
     "cpl": dict(method="cpl", alpha=0.1, contrastive_bias=0.5),
