@@ -79,6 +79,8 @@ def bc_term(logp_w_steps: torch.Tensor, logp_l_steps: torch.Tensor, sides: BCSid
     protocol of :mod:`labcore.training`). The order of the two segments does not matter for ``both``.
     """
     if sides == "both":
+        if mask_w is None and mask_l is None:  # the arithmetic the committed CPL+BC cells were trained with
+            return -0.5 * (logp_w_steps.mean(-1) + logp_l_steps.mean(-1))
         return 0.5 * (_mean_nll(logp_w_steps, mask_w) + _mean_nll(logp_l_steps, mask_l))
     if sides == "preferred":
         return _mean_nll(logp_w_steps, mask_w)
