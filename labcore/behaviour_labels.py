@@ -113,19 +113,6 @@ def label_log_density(labels: StepLabels, a: np.ndarray) -> np.ndarray:
     return np.logaddexp(other, expert)
 
 
-def sample_labels(labels: StepLabels, samples: int, rng: np.random.Generator) -> np.ndarray:
-    """``samples`` fresh actions from each step's label, ``[N, samples, d]`` (strictly inside the box)."""
-    n, d = labels.expert_mean.shape
-    pick = rng.random((n, samples)) < labels.epsilon[:, None]
-    gauss = rng.standard_normal((n, samples, d))
-    expert = np.tanh(labels.expert_mean[:, None] + labels.std * gauss)
-    if labels.distractor_mean is None:
-        other = rng.uniform(-1.0, 1.0, (n, samples, d))
-    else:
-        other = np.tanh(labels.distractor_mean[:, None] + labels.std * gauss)
-    return np.clip(np.where(pick[..., None], other, expert), -_EDGE, _EDGE)
-
-
 def _component(labels: StepLabels, which: str, samples: int, rng: np.random.Generator) -> np.ndarray:
     """``samples`` draws from one part of each step's label (``expert`` or ``distractor``), ``[N, samples, d]``."""
     n, d = labels.expert_mean.shape
@@ -133,6 +120,13 @@ def _component(labels: StepLabels, which: str, samples: int, rng: np.random.Gene
         return np.clip(rng.uniform(-1.0, 1.0, (n, samples, d)), -_EDGE, _EDGE)
     mean = labels.expert_mean if which == "expert" else labels.distractor_mean
     return np.clip(np.tanh(mean[:, None] + labels.std * rng.standard_normal((n, samples, d))), -_EDGE, _EDGE)
+
+
+def sample_labels(labels: StepLabels, samples: int, rng: np.random.Generator) -> np.ndarray:
+    """``samples`` fresh actions from each step's label, ``[N, samples, d]`` (strictly inside the box)."""
+    pick = rng.random((len(labels.epsilon), samples)) < labels.epsilon[:, None]
+    expert, other = _component(labels, "expert", samples, rng), _component(labels, "distractor", samples, rng)
+    return np.where(pick[..., None], other, expert)
 
 
 def label_neg_entropy(labels: StepLabels, phi: str, samples: int = ENTROPY_SAMPLES, seed: int = 0,

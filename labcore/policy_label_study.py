@@ -625,15 +625,20 @@ def _rates_by_seed(entry: dict) -> dict[int, float]:
     return {int(r["seed"]): float(r["success_rate"]) for r in entry["per_seed"]}
 
 
+def _paired(a: dict, b: dict) -> list[float]:
+    """Per-seed ``a - b`` over the training seeds both merged entries have, in seed order."""
+    ra, rb = _rates_by_seed(a), _rates_by_seed(b)
+    return [ra[k] - rb[k] for k in sorted(set(ra) & set(rb))]
+
+
 def seed_difference(a: dict, b: dict) -> tuple[float, float, float, int]:
     """``(mean, low, high, n)`` of ``a - b`` over the training seeds both merged entries have: paired by seed, since
     both methods of a seed start from the same BC checkpoint (t interval of the per-seed differences)."""
-    ra, rb = _rates_by_seed(a), _rates_by_seed(b)
-    common = sorted(set(ra) & set(rb))
-    if not common:
+    diffs = _paired(a, b)
+    if not diffs:
         raise ValueError("the two entries share no training seed.")
-    mean, lo, hi = seed_interval([ra[k] - rb[k] for k in common])
-    return mean, lo, hi, len(common)
+    mean, lo, hi = seed_interval(diffs)
+    return mean, lo, hi, len(diffs)
 
 
 def seed_change(first: list[float], second: list[float], confidence: float = 0.95) -> tuple[float, float, float]:
@@ -652,11 +657,6 @@ def seed_change(first: list[float], second: list[float], confidence: float = 0.9
     dof = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
     half = float(stats.t.ppf(0.5 + confidence / 2, dof) * se)
     return d, d - half, d + half
-
-
-def _paired(a: dict, b: dict) -> list[float]:
-    ra, rb = _rates_by_seed(a), _rates_by_seed(b)
-    return [ra[k] - rb[k] for k in sorted(set(ra) & set(rb))]
 
 
 BC_CEILING = 0.85
@@ -698,12 +698,12 @@ def claims(merged: dict) -> list[dict]:
     for task, cells in merged["tasks"].items():
         for dataset, cell in cells.items():
             m = cell["methods"]
-            bc = seed_summary([r["success_rate"] for r in m["bc"]["per_seed"]]) if "bc" in m else None
-            if bc is not None and bc["seed_mean"] >= BC_CEILING:
+            bc = [r["success_rate"] for r in m["bc"]["per_seed"]] if "bc" in m else []
+            if bc and np.mean(bc) >= BC_CEILING:
                 ceiling.add((task, dataset))
                 for claim in ("label_acts", "one_sample_beats_deterministic", "ppl_beats_cpl", "cpl_beats_bc", "ppl_beats_bc", "dpo_below_bc"):
                     out.append({"claim": claim, "task": task, "dataset": dataset, "holds": None,
-                                "evidence": f"BC at the ceiling ({bc['seed_mean']:.0%} over {bc['seeds']} seeds): no room to show what a method adds"})
+                                "evidence": f"BC at the ceiling ({np.mean(bc):.0%} over {len(bc)} seeds): no room to show what a method adds"})
                 continue
             parts = [judge("label_acts", task, dataset, m, "ppl", other) for other in PPL_ABLATIONS]
             known = [p for p in parts if p["holds"] is not None]
