@@ -18,12 +18,15 @@ $(STAMP): environment.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --disable-pip-version-check -q -r environment.txt
 	$(BIN)/python -m pip install --disable-pip-version-check -q --no-deps -e .
+	@# Rerun's documented opt-out of its usage statistics (the viewers send them; `rerun analytics details` says what)
+	$(BIN)/rerun analytics disable >/dev/null || echo "could not switch Rerun's usage statistics off: run '$(BIN)/rerun analytics disable'"
 	@touch $@
 
 # Rooted at the checkout, so runs/ (recordings, datasets) and assets/ are in the file browser; opens on lesson 01.
 # --allow-root only when started as root (containers), where JupyterLab refuses to start without it.
-# jupyter_server_config.json: the lab's pages may connect only to this machine (JupyterLab, the live Rerun viewer's
-# local gRPC server): no news or update checks, and the Rerun viewer's own version check is refused by the browser.
+# jupyter_server_config.json: the lab's pages may connect only to the Jupyter server itself (the live Rerun viewer's
+# data comes through the widget's channel), so nothing else is reached from the browser; no news, update checks or
+# extension searches on PyPI.
 LAB_FLAGS ?= --ServerApp.root_dir=$(CURDIR) --config=$(CURDIR)/jupyter_server_config.json $(if $(filter 0,$(shell id -u)),--allow-root)
 
 lab: install

@@ -52,7 +52,7 @@ import numpy as np
 
 import labcore
 from labcore.atomic import atomic_path
-from labcore.envs import EnvSpec, check_env_id, gymnasium_spec
+from labcore.envs import EnvSpec, check_env_id, gymnasium_spec, make_env
 from labcore.paths import runs_dir, runs_root
 from labcore.rollouts import Episode, EpisodeJob
 
@@ -143,6 +143,19 @@ def _finish(tmp: Path, out_dir: Path) -> None:
         os.replace(tmp, out_dir)
 
 
+def _observation_space(env_spec, obs_dim: int) -> gym.spaces.Box:
+    """The environment's own observation space (what Minari stores with the data), checked against the episodes."""
+    env = make_env(**env_spec.kwargs)
+    try:
+        space = env.observation_space
+    finally:
+        env.close()
+    if space.shape != (obs_dim,):
+        raise DatasetError(f"the episodes have {obs_dim}-d observations but {env_spec.id} observes {space.shape}; "
+                           "collect them from this environment.")
+    return space
+
+
 def _episode_buffer(ep: Episode, index: int):
     from minari.data_collector import EpisodeBuffer
 
@@ -201,7 +214,7 @@ def save_dataset(
                 warnings.simplefilter("ignore", UserWarning)  # Minari nags about optional metadata fields
                 minari.create_dataset_from_buffers(
                     dataset_id, [_episode_buffer(ep, i) for i, ep in enumerate(episodes)], env=env_spec,
-                    observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64),
+                    observation_space=_observation_space(env_spec, obs_dim),
                     action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
                     algorithm_name=str(collection.get("kind", "collection")), author="labcore",
                     description=f"{collection['env_id']} rollouts with policy labels (labcore {labcore.__version__})",

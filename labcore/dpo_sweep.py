@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 from labcore.sweep import Cell, CellContext
 
@@ -37,12 +37,26 @@ def _scale(experiment: str, profile: str):
     raise ValueError(f"experiment must be one of {EXPERIMENTS}; got {experiment!r}.")
 
 
-def cells(experiment: str, env_id: str, profile: str, seed: int = 0) -> list[Cell]:
-    """The grid of one environment and seed: reference, one cell per method (and on Lift the scripted and study cells)."""
+def _cell_scale(config: dict):
+    """The scale a cell runs at: its profile's, in the arithmetic its configuration names (the machine that planned the
+    sweep chose it, :mod:`labcore.precision`; a Ray worker of another kind must not choose again)."""
+    scale = _scale(config["experiment"], config["profile"])
+    precision = config.get("scale", {}).get("precision", scale.precision)
+    return scale if precision == scale.precision else replace(scale, precision=precision)
+
+
+def cells(experiment: str, env_id: str, profile: str, seed: int = 0, precision: str | None = None) -> list[Cell]:
+    """The grid of one environment and seed: reference, one cell per method (and on Lift the scripted and study cells).
+
+    ``precision`` (``float32`` or ``bfloat16``) replaces the arithmetic this machine chose for the profile
+    (:mod:`labcore.precision`); it is part of every cell's configuration, so a grid planned in the other arithmetic is
+    another grid."""
     from labcore.reproduce import PREFERENCE_METHODS
 
-    base = {"experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed,
-            "scale": json.loads(json.dumps(asdict(_scale(experiment, profile))))}
+    scale = _scale(experiment, profile)
+    if precision is not None:
+        scale = replace(scale, precision=precision)
+    base = {"experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": json.loads(json.dumps(asdict(scale)))}
     folder = env_id.replace("/", "__")
     ref = Cell(f"{env_id}/reference", "labcore.dpo_sweep:reference_cell", base, file=f"{folder}/reference.json", artefacts=True)
     grid = [ref] + [Cell(f"{env_id}/{name}", "labcore.dpo_sweep:method_cell", {**base, "method": name}, (ref.key,), f"{folder}/{name}.json",
@@ -61,7 +75,7 @@ def _rebuilt(config: dict, context: CellContext):
 
     (key,) = [k for k in context.inputs if k.endswith("/reference")]
     folder = context.input_dirs[key]
-    return load_policy(folder / "bc.pt"), preference_data(load_episodes(folder), _scale(config["experiment"], config["profile"]), config["seed"])
+    return load_policy(folder / "bc.pt"), preference_data(load_episodes(folder), _cell_scale(config), config["seed"])
 
 
 def reference_cell(config: dict, context: CellContext) -> dict:
@@ -72,7 +86,7 @@ def reference_cell(config: dict, context: CellContext) -> dict:
     from labcore.models import save_policy
     from labcore.reproduce import collect_demonstrations, evaluate_method, pair_record, reference_rollouts_and_pairs, train_reference
 
-    env_id, seed, scale = config["env_id"], config["seed"], _scale(config["experiment"], config["profile"])
+    env_id, seed, scale = config["env_id"], config["seed"], _cell_scale(config)
     timings, clock = {}, time.perf_counter()
     demos = collect_demonstrations(env_id, scale, seed, context.workers, context.progress)
     timings["demonstrations"], clock = time.perf_counter() - clock, time.perf_counter()
@@ -95,7 +109,7 @@ def method_cell(config: dict, context: CellContext) -> dict:
     from labcore.reproduce import evaluate_method, train_preference_method, train_rlhf
 
     env_id, seed, profile, name = config["env_id"], config["seed"], config["profile"], config["method"]
-    scale = _scale(config["experiment"], profile)
+    scale = _cell_scale(config)
     reference, prefs = _rebuilt(config, context)
     clock = time.perf_counter()
     if name == "rlhf":
@@ -118,7 +132,7 @@ def scripted_cell(config: dict, context: CellContext) -> dict:
     from labcore.policies import scripted_policy
     from labcore.rollouts import PolicySpec, evaluate
 
-    env_id, scale = config["env_id"], _scale(config["experiment"], config["profile"])
+    env_id, scale = config["env_id"], _cell_scale(config)
     clock = time.perf_counter()
     ev = evaluate(env_id, PolicySpec("scripted", 0.0), n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=context.workers,
                   max_episode_steps=scale.max_episode_steps, progress=context.progress)
@@ -136,9 +150,10 @@ def lift_study_cell(config: dict, context: CellContext) -> dict:
     return {"policy_label_study": study, "timings_s": {f"study/{k}": v for k, v in study["timings_s"].items()}}
 
 
-def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[str, dict]) -> dict:
-    """The record :func:`labcore.reproduce.reproduce_dpo` writes (plus Lift's extras), or a ``ValueError`` naming missing cells."""
-    grid = cells(experiment, env_id, profile, seed)
+def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[str, dict], precision: str | None = None) -> dict:
+    """The record :func:`labcore.reproduce.reproduce_dpo` writes (plus Lift's extras), or a ``ValueError`` naming missing cells
+    (``precision``: as for :func:`cells`)."""
+    grid = cells(experiment, env_id, profile, seed, precision)
     missing = [c.key for c in grid if c.key not in records]
     if missing:
         raise ValueError(f"{experiment} on {env_id} is incomplete: missing cells {missing}; run the sweep again.")
@@ -155,7 +170,7 @@ def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[s
         for stage, seconds in record["timings_s"].items():
             timings[stage] = timings.get(stage, 0.0) + seconds
     record = {
-        "experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": asdict(_scale(experiment, profile)),
+        "experiment": experiment, "env_id": env_id, "profile": profile, "seed": seed, "scale": grid[0].config["scale"],
         "selection": "final policy of each method; evaluation seeds 0.. are disjoint from the training data's 1000..",
         "reference": ref["reference"], "pairs": ref["pairs"], "decisive_pairs": ref["decisive_pairs"], "rollout_returns": ref["rollout_returns"],
         "reward_model": extra.pop("reward_model", None), "methods": methods, **extra, "timings_s": timings,

@@ -88,13 +88,19 @@ def metaworld_task_names() -> tuple[str, ...]:
     return tuple(sorted(metaworld.ALL_V3_ENVIRONMENTS))
 
 
+#: dm_control suite domains that cannot be built with the pinned stack, and why (the factory refuses them by name).
+DMC_UNAVAILABLE = {
+    "quadruped": "dm-control 1.0.28's quadruped calls numpy.in1d, which numpy 2.4 removed (the pinned numpy)",
+}
+
+
 @functools.lru_cache(maxsize=None)
 def dmc_task_names() -> tuple[str, ...]:
-    """All dm_control suite ``domain-task`` names."""
+    """The dm_control suite ``domain-task`` names the pinned stack can build (all but :data:`DMC_UNAVAILABLE`)."""
     _require("dm_control", "dm-control")
     from dm_control import suite
 
-    return tuple(f"{d}-{t}" for d, t in suite.ALL_TASKS)
+    return tuple(f"{d}-{t}" for d, t in suite.ALL_TASKS if d not in DMC_UNAVAILABLE)
 
 
 def valid_env_ids() -> list[str]:
@@ -225,8 +231,35 @@ def _metaworld_class(task: str):
     return env_dict.ALL_V3_ENVIRONMENTS[task]
 
 
+def _declare_observed_goal(env) -> None:
+    """Make a Meta-World environment's observation space the one its observations lie in.
+
+    Meta-World 3 computes ``sawyer_observation_space`` once, when the environment
+    is built and still partially observable, so the goal's three numbers (the
+    last three) are declared to lie in [0, 0]. ``set_task`` with an MT1 task then
+    makes it fully observable: the goal is observed, and every observation falls
+    outside the declared space (gymnasium's ``check_env`` fails, and so does
+    upstream's own ``gym.make("Meta-World/MT1", ...)``). Recomputing the space
+    now gives the goal dimensions the task's ``goal_space`` bounds.
+    """
+    fresh = type(env).sawyer_observation_space.func(env)  # a functools.cached_property: compute it again, now
+    env.__dict__["sawyer_observation_space"] = fresh
+    env.observation_space = fresh
+
+
 class MetaWorldSuccess(gym.Wrapper):
-    """Casts Meta-World's ``info['success']`` (a float) to ``bool``."""
+    """Casts Meta-World's ``info['success']`` (a float) to ``bool``, and honours ``reset(seed=...)``.
+
+    Meta-World's ``reset`` ignores its seed (its own call is ``env.seed(s)``), so
+    the environment's generator would stay unseeded and the Gymnasium contract
+    (``reset(seed=s)`` seeds ``np_random``) fails. The goal is frozen, so the
+    generator draws nothing during an episode: seeding it changes no episode.
+    """
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self.env.unwrapped.seed(int(seed))
+        return self.env.reset(seed=seed, options=options)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -384,6 +417,8 @@ def check_env_id(env_id: str) -> tuple[str, str]:
     if env_id.startswith(DMC_PREFIX):
         name = env_id[len(DMC_PREFIX):]
         _require("dm_control", "dm-control")
+        if name.split("-", 1)[0] in DMC_UNAVAILABLE:
+            raise _unknown(env_id, f"{DMC_UNAVAILABLE[name.split('-', 1)[0]]}; pick another domain")
         if name not in dmc_task_names():
             raise _unknown(env_id, f"the dm_control suite has no task {name!r}")
         return "dmc", name
@@ -415,6 +450,7 @@ def make_env(env_id: str, goal: int = 0, benchmark_seed: int = 0, max_episode_st
         with reused_compiled_models():
             env = benchmark.train_classes[task]()
         env.set_task(benchmark.train_tasks[goal])
+        _declare_observed_goal(env)
         env.max_path_length = max(env.max_path_length, max_episode_steps)
         from labcore.reset_cache import MetaWorldResetCache
 

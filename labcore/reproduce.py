@@ -31,7 +31,7 @@ from __future__ import annotations
 import contextlib
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +39,7 @@ import numpy as np
 from labcore.bc import BCConfig, train_bc
 from labcore.labels import report_rule_pairs
 from labcore.models import save_policy
+from labcore.precision import machine_precision
 from labcore.ppo import PPOConfig, ppo_finetune
 from labcore.profiles import PROFILES
 from labcore.rlhf import RLHFConfig, rwr_finetune, train_reward_model
@@ -74,11 +75,13 @@ class ReproduceScale:
     """Episode length (the report's 150 on Meta-World)."""
     bc_log_std: float = -1.0
     """Fixed log std of the BC policy (and so of every policy fine-tuned from it): the noise of its stochastic rollouts."""
-    precision: str = "bfloat16"
+    precision: str = field(default_factory=machine_precision)
     """Arithmetic of DPO's, DPOP's and the reward model's forward passes while they train
-    (:attr:`labcore.training.PreferenceConfig.precision`, :attr:`labcore.rlhf.RLHFConfig.precision`): ``bfloat16``
-    makes an epoch about 1.6 times faster on CPUs with bfloat16 matrix units and leaves the paper-scale results within
-    their intervals (``assets/results/metaworld-dpo_*_paper.json`` against the float32 runs kept beside them)."""
+    (:attr:`labcore.training.PreferenceConfig.precision`, :attr:`labcore.rlhf.RLHFConfig.precision`), chosen by the
+    machine (:func:`labcore.precision.machine_precision`): ``bfloat16`` where the CPU has bfloat16 matrix units (an
+    epoch about 1.6 times faster there; the paper-scale results stay within their intervals,
+    ``assets/results/metaworld-dpo_*_paper.json`` against the float32 runs kept beside them), ``float32`` elsewhere
+    (where bfloat16 is emulated and many times slower). Every result records which one it used."""
 
 
 SCALES = {
@@ -121,9 +124,11 @@ def closing_loggers(callbacks: list):
 
 def reproduce_metaworld_dpo(
     task: str, profile: str, seed: int = 0, workers: int | None = None, progress: bool = True, rrd_dir: str | Path | None = None,
-    policy_dir: str | Path | None = None,
+    policy_dir: str | Path | None = None, precision: str | None = None,
 ) -> dict:
     """Run the whole pipeline for one Meta-World task; returns the result record (see :func:`reproduce_dpo`).
+
+    ``precision`` replaces the arithmetic the machine chose (:attr:`ReproduceScale.precision`).
 
     Notebook 03 calls the same stages one at a time: :func:`collect_demonstrations`,
     :func:`train_reference`, :func:`reference_rollouts_and_pairs`,
@@ -132,7 +137,8 @@ def reproduce_metaworld_dpo(
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     env_id = task if task.startswith("metaworld/") else f"metaworld/{task}"
-    return reproduce_dpo(env_id, profile, SCALES[profile], "metaworld-dpo", seed, workers, progress, rrd_dir, policy_dir)
+    scale = SCALES[profile] if precision is None else replace(SCALES[profile], precision=precision)
+    return reproduce_dpo(env_id, profile, scale, "metaworld-dpo", seed, workers, progress, rrd_dir, policy_dir)
 
 
 @dataclass

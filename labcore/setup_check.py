@@ -65,6 +65,9 @@ def check_environment(minutes: dict[str, float] | None = None, render: bool = Fa
     ``minutes`` maps a profile to the notebook's expected wall time on 2 CPU cores,
     e.g. ``{"smoke": 1, "lab": 12}``.
     """
+    # the graded questions' comparisons take their references now, before any answer cell of the lesson has run
+    import labcore.answer_checks  # noqa: F401
+
     profile = current_profile()
     report = EnvironmentReport(profile)
     missing = []

@@ -43,6 +43,7 @@ object store is not used for them.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib
 import json
@@ -164,17 +165,45 @@ def load_function(path: str) -> Callable:
     return getattr(importlib.import_module(module), name)
 
 
-TORCH_THREADS_FIELD = "_labcore_torch_threads"
-"""Where :func:`execute_cell` hands the driver the number of torch threads the cell ran with (kept in ``record["sweep"]``):
-a cell's floating-point results are bit for bit the same only for the same thread count, since torch splits its sums
-over its threads (Ray gives a task one CPU, a run in this process has every core)."""
+CELL_THREADS = 1
+"""Threads every math library's pool gets while a cell runs, in this process and on Ray alike (where a task has one
+CPU): a cell's floating-point results are bit for bit the same only for the same thread counts, since torch, OpenMP and
+BLAS split their sums over their threads."""
+THREADS_FIELD = "_labcore_threads"
+"""Where :func:`execute_cell` hands the driver the thread pools the cell ran with (kept in ``record["sweep"]``)."""
 
 
-def _torch_threads() -> int | None:
-    import sys
+def thread_pools() -> dict:
+    """torch's intra-op threads and every native thread pool loaded in this process (threadpoolctl's view:
+    ``"<user_api>/<internal_api>"`` -> threads), for a cell's record."""
+    from threadpoolctl import threadpool_info
 
-    torch = sys.modules.get("torch")  # a cell that never imported torch trained nothing with it
-    return None if torch is None else int(torch.get_num_threads())
+    torch = sys.modules.get("torch")
+    pools: dict[str, int] = {}
+    for pool in threadpool_info():
+        name = f"{pool['user_api']}/{pool['internal_api']}"
+        pools[name] = max(pools.get(name, 0), int(pool["num_threads"]))
+    return {"torch": None if torch is None else int(torch.get_num_threads()), "pools": dict(sorted(pools.items()))}
+
+
+@contextlib.contextmanager
+def cell_threads(threads: int = CELL_THREADS):
+    """Every math library's thread pool limited to ``threads`` for the block, then put back.
+
+    threadpoolctl limits the pools of the libraries loaded when the block starts, so torch and numpy (which load the
+    OpenMP and BLAS runtimes the lab uses) are imported first; torch's own intra-op count is set beside them.
+    """
+    import numpy  # noqa: F401  (loads its BLAS, so that its pool is limited too)
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with threadpool_limits(limits=threads):
+            yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def execute_cell(function: str, config: dict, inputs: dict[str, dict], input_dirs: dict[str, str], artefact_dir: str | None,
@@ -187,14 +216,16 @@ def execute_cell(function: str, config: dict, inputs: dict[str, dict], input_dir
         tmp.mkdir(parents=True)
     context = CellContext(inputs, {k: Path(v) for k, v in input_dirs.items()}, tmp, workers, progress)
     try:
-        result = load_function(function)(config, context)
+        with cell_threads(CELL_THREADS):
+            result = load_function(function)(config, context)
+            pools = thread_pools()  # at the end: a library the cell loaded itself shows what it ran with
     except BaseException:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
         raise
     if not isinstance(result, dict):
         raise TypeError(f"cell function {function} returned {type(result).__name__}, not a dict.")
-    result = dict(result, **{TORCH_THREADS_FIELD: _torch_threads()})
+    result = dict(result, **{THREADS_FIELD: pools})
     if tmp is not None:
         final = Path(artefact_dir)
         shutil.rmtree(final, ignore_errors=True)
@@ -351,10 +382,10 @@ class Sweep:
         cells that were current before but are stale now, because this result differs from the one they were computed
         from (and the cell itself, if one of its inputs was made again while it ran, as can happen on a cluster)."""
         record = dict(result)
-        threads = record.pop(TORCH_THREADS_FIELD, None)
+        threads = record.pop(THREADS_FIELD, None) or {}
         record[cell.hash_field] = self.hashes[cell.key]
         record["sweep"] = {"key": cell.key, "inputs": {k: self.hashes[k] for k in cell.inputs}, "seconds": seconds, "attempts": attempts,
-                           "torch_threads": threads, "input_results": input_results}
+                           "torch_threads": threads.get("torch"), "thread_pools": threads.get("pools"), "input_results": input_results}
         old = self._stored(cell.key)
         before = None if old is None else self.fingerprint(cell.key, old)
         candidates = [c for c in self.dependants(cell.key) if self._stored(c.key) is not None]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sockets import listening, loopback
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 # software WebGL (SwiftShader) and no background traffic: the probe of this machine needs all of these
@@ -130,7 +131,7 @@ def jupyterlab(tmp_path_factory):
                                "--LabApp.expose_app_in_browser=True", "--allow-root"],
                               env=env, cwd=root, stdout=log, stderr=subprocess.STDOUT)
     try:
-        yield f"http://127.0.0.1:{port}", token, root
+        yield f"http://127.0.0.1:{port}", token, root, server.pid
     finally:
         server.terminate()  # the server shuts its kernels down
         try:
@@ -138,6 +139,22 @@ def jupyterlab(tmp_path_factory):
         except subprocess.TimeoutExpired:
             server.kill()
         log.close()
+
+
+def _kernels_of(server_pid: int) -> list[int]:
+    """The process ids of the kernels a Jupyter server started (its children running ipykernel)."""
+    kernels = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if int(stat[stat.rindex(")") + 2:].split()[1]) == server_pid and "ipykernel" in cmdline:
+            kernels.append(int(entry.name))
+    return kernels
 
 
 def _coloured(pixels: np.ndarray) -> np.ndarray:
@@ -150,18 +167,19 @@ KERNEL_CONNECTED = ("() => { const w = window.jupyterapp && window.jupyterapp.sh
 
 
 def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inline_rerun_viewer(browser, jupyterlab):
-    """``LAB_BROWSER_SHOTS=DIR`` keeps the screenshots the test looked at."""
+    """``LAB_BROWSER_SHOTS=DIR`` keeps the screenshots the test looked at; ``LAB_BROWSER_CONSOLE=1`` prints the page's console."""
     import os
 
     import matplotlib.image
 
-    base, token, root = jupyterlab
+    base, token, root, server_pid = jupyterlab
     page = browser.new_page(viewport={"width": 1200, "height": 1000})
     page.set_default_timeout(60_000)
     requests, refused, problems = [], [], []
     page.on("request", lambda r: requests.append(r.url))
     page.on("requestfailed", lambda r: refused.append(r.url) if "ERR_BLOCKED_BY_CSP" in (r.failure or "") else None)
     page.on("pageerror", lambda e: problems.append(str(e)))
+    page.on("console", lambda m: print(f"[console {m.type}] {m.text[:300]}", flush=True) if os.environ.get("LAB_BROWSER_CONSOLE") else None)
     started = time.monotonic()
     for _ in range(120):  # the server takes a few seconds to listen
         try:
@@ -211,14 +229,18 @@ def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inl
     if os.environ.get("LAB_BROWSER_SHOTS"):
         matplotlib.image.imsave(Path(os.environ["LAB_BROWSER_SHOTS"]) / "scene.png", scene)
     text = outputs()
+    kernels = _kernels_of(server_pid)
+    kernel_sockets = {pid: listening(pid) for pid in kernels}  # while the kernel still holds its viewer and recordings
     page.close()
 
     assert "live viewer: True" in text and "Timed out" not in text and "Traceback" not in text, text[:3000]
     assert problems == []
-    # only JupyterLab and the kernel's gRPC server on this machine; the viewer's own version check (api.github.com)
-    # is refused by the browser under the lab's Content-Security-Policy, before anything leaves the machine
-    outside = [u for u in requests if not u.startswith((base, "http://127.0.0.1:", "data:", "blob:"))]
-    assert [u for u in outside if u not in refused] == [], outside
+    # the kernel that streamed listens on nothing but loopback (its own Jupyter channels; the viewer needs no port)
+    assert kernels and all(loopback(a) for sockets in kernel_sockets.values() for a in sockets), kernel_sockets
+    # the page asked nothing of any host but the Jupyter server: the stream came through the widget's channel, and
+    # neither the viewer nor JupyterLab phoned home (telemetry, version checks, news)
+    outside = [u for u in requests if not u.startswith((base, "data:", "blob:"))]
+    assert outside == [], outside
     during = [(e, c) for e, c in curves if 0 <= e < 24]
     print(f"JupyterLab: viewer on screen after {loaded:.0f} s; share of the plots' width the curves reach, by epoch {[(e, round(c, 4)) for e, c in during]}; "
           f"whole test {time.monotonic() - started:.0f} s")
@@ -261,7 +283,7 @@ def test_a_student_answers_the_panel_in_jupyterlab_and_every_click_is_saved(brow
     the browser writes each answer to the labels file at once."""
     import json
 
-    base, token, root = jupyterlab
+    base, token, root, server_pid = jupyterlab
     cells = [{"cell_type": "code", "metadata": {}, "source": c, "outputs": [], "execution_count": None} for c in PANEL_CELLS]
     (root / "panel.ipynb").write_text(json.dumps({"cells": cells, "metadata": {"kernelspec": {"name": "python3", "display_name": "Python 3",
                                                                                                "language": "python"}}, "nbformat": 4, "nbformat_minor": 5}))

@@ -159,3 +159,25 @@ def test_a_dataset_folder_needs_a_versioned_name(tmp_path, episodes):
     with pytest.raises(ValueError, match="demos-v0"):
         save_dataset(tmp_path / "demos", episodes, record())
     assert list(tmp_path.iterdir()) == []
+
+
+
+def test_a_saved_dataset_stores_the_environments_true_observation_space(tmp_path, monkeypatch, episodes):
+    """Minari keeps the space the environment declares (Meta-World's goal dimensions bounded, not [0, 0] or unbounded),
+    and every stored observation lies inside it."""
+    import minari
+
+    from labcore.datasets import default_dataset_dir, minari_dataset_id
+    from labcore.envs import make_env
+
+    monkeypatch.setenv("LAB_RUNS_DIR", str(tmp_path))
+    folder = default_dataset_dir(ENV, "space")
+    save_dataset(folder, episodes, record())
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    dataset = minari.load_dataset(minari_dataset_id(folder))
+    declared = make_env(ENV, goal=episodes[0].job.env.goal).observation_space
+    np.testing.assert_array_equal(dataset.observation_space.low, declared.low)
+    np.testing.assert_array_equal(dataset.observation_space.high, declared.high)
+    assert np.isfinite(dataset.observation_space.high[36:39]).all() and (dataset.observation_space.high[36:38] > 0).all()
+    for episode in dataset.iterate_episodes():
+        assert all(obs in dataset.observation_space for obs in episode.observations)

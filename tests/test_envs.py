@@ -151,3 +151,38 @@ def test_an_environment_built_from_a_copied_compiled_model_runs_the_same_episode
     other = envs.make_env(env_id, reset_cache=False)
     other.unwrapped.model.body_pos[:] += 1.0  # each environment owns its copy
     assert not np.array_equal(other.unwrapped.model.body_pos, copied.unwrapped.model.body_pos)
+
+
+def test_gymnasiums_checker_passes_on_every_environment_of_the_factory():
+    """``check_env`` on every id the factory accepts: observations inside the declared space (Meta-World's goal
+    dimensions included), ``reset(seed=s)`` seeding the environment's generator, the same observation for the same seed."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    failures = {}
+    for env_id in valid_env_ids():
+        env = make_env(env_id, max_episode_steps=20)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # its advice (e.g. unbounded spaces) is not a failure
+                check_env(env, skip_render_check=True)
+        except AssertionError as err:
+            failures[env_id] = str(err)[:200]
+        finally:
+            env.close()
+    assert not failures, failures
+
+
+def test_meta_worlds_goal_is_declared_where_it_is_observed():
+    env = make_env("metaworld/bin-picking-v3", goal=5)
+    obs, _ = env.reset(seed=0)
+    space = env.observation_space
+    assert np.any(obs[36:39] != 0.0)  # the goal is observed (upstream's space declares [0, 0] there)
+    assert obs in space and np.any(space.low[36:39] < space.high[36:39])
+
+
+def test_a_dm_control_domain_the_pinned_stack_cannot_build_is_refused_with_the_reason():
+    assert not any(i.startswith("dmc/quadruped") for i in valid_env_ids())
+    with pytest.raises(UnknownEnvironmentError, match="numpy.in1d"):
+        make_env("dmc/quadruped-walk")

@@ -7,21 +7,53 @@ import time
 
 import numpy as np
 import pytest
+from sockets import listening, loopback
 
 
 class CopyingViewer:
-    """Stands in for the lab's live viewer: its sink is a second file, whose growth shows what reached it and when."""
+    """The lab's live viewer with its channel to the browser tapped: every message it sends is kept (each is a piece of
+    recording the browser's viewer decodes on its own); their growth shows what reached the browser and when."""
 
     def __init__(self, path):
+        from labcore.viz.notebook import LiveViewer
+
         self.path = path
+        self.viewer = LiveViewer(height=300)
+        self.viewer.MIN_INTERVAL_S = 0.0  # every push goes out (the lab's viewer coalesces pushes closer than 50 ms)
+        self.messages = []
 
-    def sink(self):
-        import rerun as rr
+        def tapped(widget, content, buffers=None):
+            assert widget is self.viewer.widget and content == {"type": "rrd"} and bytes(buffers[0][:4]) == b"RRF2"
+            self.messages.append(bytes(buffers[0]))
+        import ipywidgets
 
-        return rr.FileSink(str(self.path))
+        self._send = ipywidgets.Widget.send
+        ipywidgets.Widget.send = tapped
+
+    def close(self):
+        import ipywidgets
+
+        ipywidgets.Widget.send = self._send
+
+    def sink(self, recording, blueprint=None, application_id="labcore"):
+        return self.viewer.sink(recording, blueprint, application_id)
+
+    def pump(self, force=False):
+        self.viewer.pump(force)
+
+    def release(self, stream):
+        self.viewer.release(stream)
 
     def received(self) -> int:
-        return self.path.stat().st_size if self.path.exists() else 0
+        return sum(len(m) for m in self.messages)
+
+    def pieces(self) -> list:
+        """Every message as its own ``.rrd`` file, in the order sent."""
+        out = []
+        for i, message in enumerate(self.messages):
+            out.append(self.path.with_name(f"{self.path.stem}_{i:03d}.rrd"))
+            out[-1].write_bytes(message)
+        return out
 
 
 @pytest.fixture
@@ -37,7 +69,9 @@ def pushes(monkeypatch):
         seen.append((time.monotonic(), state["viewer"].received()))
 
     monkeypatch.setattr(rs, "push_live", recording_push)
-    return seen, state
+    yield seen, state
+    if "viewer" in state:
+        state["viewer"].close()
 
 
 def test_training_curves_reach_the_viewer_epoch_by_epoch_and_the_file_at_the_end(tmp_path, pushes):
@@ -53,10 +87,13 @@ def test_training_curves_reach_the_viewer_epoch_by_epoch_and_the_file_at_the_end
         assert len(seen) == e + 1 and seen[-1][1] > (seen[-2][1] if e else 0), "each epoch reaches the viewer before the next begins"
         assert not path.exists(), "the file appears only when complete"
     logger.close()
-    for recorded in (path, viewer.path):  # the same stream in both sinks
-        series = read_scalar_series(recorded)
+    streamed: dict = {}
+    for piece in viewer.pieces():  # what the browser received, piece by piece
+        for name, points in read_scalar_series(piece).items():
+            streamed.setdefault(name, []).extend(points)
+    for series in (read_scalar_series(path), streamed):  # the same stream in both sinks
         for name in ("loss", "logp_chosen", "accuracy"):
-            assert series[f"train/{name}"] == [(h["epoch"], pytest.approx(h[name])) for h in history]
+            assert sorted(series[f"train/{name}"]) == [(h["epoch"], pytest.approx(h[name])) for h in history]
 
 
 def test_an_interrupted_training_leaves_no_recording(tmp_path):
@@ -112,14 +149,31 @@ def test_the_inline_viewer_queues_a_file_until_the_browser_has_loaded_it():
     assert viewer.widget._event_queue == [({"type": "rrd"}, [b"first"]), ({"type": "rrd"}, [b"second"])]  # in order, none lost
 
 
-def test_the_live_viewer_serves_its_stream_on_a_local_port_and_is_left_out_when_headless(tmp_path):
-    from labcore.viz.notebook import LiveViewer, live_viewer
+def test_the_live_viewer_needs_no_port_and_is_left_out_when_headless(tmp_path):
+    import os
+
+    from labcore.viz.notebook import LiveViewer, _streaming_widget_class, live_viewer
     from labcore.viz.rerun_metrics import RerunMetricsLogger, read_scalar_series
 
+    before = set(listening(os.getpid()))
     viewer = LiveViewer(height=300)
-    assert viewer.url.startswith("rerun+http://127.0.0.1:") and viewer.widget._url == viewer.url
     logger = RerunMetricsLogger(tmp_path / "curves.rrd", recording_name="dpo", live=viewer)
     logger(0, {"loss": 1.0})
     logger.close()
+    assert set(listening(os.getpid())) == before, "the stream goes through the widget's channel, not a server"
+    assert viewer.sent_bytes > 0 and viewer.widget._url is None and len(viewer.widget._labcore_id) == 32
     assert read_scalar_series(tmp_path / "curves.rrd") == {"train/loss": [(0, 1.0)]}
+    script = _streaming_widget_class()._esm
+    assert 'model.on("msg:custom", this.on_custom_message);' not in script and "__labcoreLive" in script
     assert live_viewer() is None  # headless, and outside a kernel: the cell says where the stream goes instead
+
+
+def test_meshcats_server_listens_on_the_loopback_address_only():
+    """Its page and its ZMQ socket, while it runs (meshcat.Visualizer() alone would serve the page on every interface)."""
+    from labcore.viz.meshcat_scene import meshcat_visualizer
+
+    with meshcat_visualizer() as vis:
+        meshcat = listening(vis.window.server_proc.pid)
+        assert len(meshcat) == 2, meshcat  # its page and its ZMQ socket
+        assert all(loopback(a) for a in meshcat), meshcat
+        assert "<html" in vis.static_html()[:2000].lower()

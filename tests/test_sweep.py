@@ -55,21 +55,31 @@ def test_a_rerun_skips_finished_cells_and_recomputes_a_truncated_one(tmp_path):
     assert sweep_check.merge(Sweep(cells, tmp_path / "run").records()) == sweep_check.merge(sweep.records())
 
 
-def test_each_cell_file_says_how_many_torch_threads_it_ran_with(tmp_path):
+def test_every_cell_runs_with_its_thread_pools_fixed_and_says_so(tmp_path):
+    """Whatever the caller's settings, a cell runs with torch's threads and every BLAS/OpenMP pool at CELL_THREADS (as a
+    Ray task does), its file records them, and the caller's settings come back afterwards."""
     import torch
+    from threadpoolctl import threadpool_info
+
+    from labcore.sweep import CELL_THREADS
 
     before = torch.get_num_threads()
     cells = sweep_check.cells(draws=2, n=10)
     try:
-        torch.set_num_threads(1)  # floating-point sums split over threads: results are bit for bit only per thread count
+        torch.set_num_threads(2)
         run_sweep(cells, tmp_path / "run", progress=False)
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
     records = Sweep(cells, tmp_path / "run").records()
     assert len(records) == len(cells)
     for record in records.values():
-        assert record["sweep"]["torch_threads"] == 1
+        assert record["sweep"]["torch_threads"] == CELL_THREADS
+        pools = record["sweep"]["thread_pools"]
+        assert pools and set(pools.values()) == {CELL_THREADS}, pools
+        assert any(name.startswith("openmp/") for name in pools) and any(name.startswith("blas/") for name in pools)
         assert not any(k.startswith("_labcore") for k in record)
+    assert {p["user_api"] for p in threadpool_info()} >= {"blas", "openmp"}
 
 
 def test_a_failing_cell_is_retried_and_the_others_go_on(tmp_path):
@@ -243,6 +253,31 @@ def test_on_ray_too_cells_computed_from_an_input_that_came_out_different_run_aga
     assert records["total"]["total"] == records["total/1"]["total"]
 
 
+def test_the_metaworld_dpo_sweep_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
+    """The whole Meta-World DPO pipeline (BC, rollouts, DPO, both DPOPs, RLHF, evaluation) number for number, in this
+    process with all its threads and on a two-node cluster with one CPU a task."""
+    import torch
+
+    from labcore import dpo_sweep
+
+    env_id = "metaworld/bin-picking-v3"
+    cells = dpo_sweep.cells("metaworld-dpo", env_id, "smoke")
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # what an in-process run has on a 2-core machine: the cells must not depend on it
+        assert run_sweep(cells, tmp_path / "here", tmp_path / "here-store", workers=1, progress=False).complete
+    finally:
+        torch.set_num_threads(before)
+    assert run_sweep(cells, tmp_path / "there", tmp_path / "there-store", ray_address=ray_cluster.address, progress=False).complete
+
+    def untimed(record):
+        return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
+    here = dpo_sweep.merge("metaworld-dpo", env_id, "smoke", 0, Sweep(cells, tmp_path / "here").records())
+    there = dpo_sweep.merge("metaworld-dpo", env_id, "smoke", 0, Sweep(cells, tmp_path / "there").records())
+    assert untimed(here) == untimed(there)
+    assert here["scale"]["precision"] in ("float32", "bfloat16")
+
+
 def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
     from labcore import policy_label_study as study
 
@@ -370,10 +405,15 @@ def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
     from labcore import dpo_sweep
     from labcore.reproduce import reproduce_metaworld_dpo
 
-    whole = json.loads(json.dumps(reproduce_metaworld_dpo("bin-picking-v3", "smoke", workers=1, progress=False)))
-    cells = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke")
+    from labcore.sweep import CELL_THREADS, cell_threads
+
+    # in bfloat16 whatever the machine chose: the precision check below examines a bfloat16 sweep
+    with cell_threads(CELL_THREADS):  # the threads a cell runs with
+        whole = json.loads(json.dumps(reproduce_metaworld_dpo("bin-picking-v3", "smoke", workers=1, progress=False, precision="bfloat16")))
+    cells = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", precision="bfloat16")
     assert run_sweep(cells, tmp_path / "run", workers=1, progress=False).complete
-    merged = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, tmp_path / "run").records())
+    merged = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, tmp_path / "run").records(), "bfloat16")
+    assert merged["scale"]["precision"] == whole["scale"]["precision"] == "bfloat16"
 
     def untimed(record):
         return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}

@@ -15,7 +15,9 @@ minibatch); its per-epoch diagnostics, validation and evaluation are left out,
 which flatters it. labcore caches the reference once and evaluates all 64
 segments of a minibatch in one pass, in float32 and with the forward pass in
 bfloat16 (``precision="bfloat16"``, :func:`labcore.training.bfloat16_mean`; it
-pays off on CPUs with AMX tiles). All run in one process with the same
+pays off only on CPUs with bfloat16 matrix units, and is many times slower where
+bfloat16 is emulated). It prints both, and which of them the pipeline's default
+(:func:`labcore.precision.machine_precision`) picks on this machine. All run in one process with the same
 allocator settings (:func:`labcore.allocator.keep_freed_memory`) and after the
 same warm-up, and are repeated, interleaved; the medians are reported.
 """
@@ -31,6 +33,7 @@ import torch
 
 from labcore.allocator import keep_freed_memory
 from labcore.models import GaussianMLPPolicy
+from labcore.precision import bfloat16_units, machine_precision
 from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
 
 
@@ -108,14 +111,22 @@ def main() -> None:
     print(f"  per-pair Python loop:         {loop:7.1f} s")
     print(f"  labcore, batched, float32:    {batched:7.1f} s  speed-up {loop / batched:.1f}x  (includes caching the reference and the before-training metrics)")
     print(f"  labcore, batched, bfloat16:   {batched_bf16:7.1f} s  speed-up {loop / batched_bf16:.1f}x")
+    units, default = bfloat16_units(), machine_precision()
+    faster = "bfloat16" if batched_bf16 < batched else "float32"
+    default_s = batched_bf16 if default == "bfloat16" else batched
+    print(f"  this CPU {'has' if units else 'has no'} bfloat16 matrix units: the default picks {default} "
+          f"({default_s:.1f} s, speed-up {loop / default_s:.1f}x); the faster here was {faster}")
     if args.out:
         from labcore.atomic import write_json_atomic
 
         write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "repeats": args.repeats, "times_s": times,
                                      "loop_s": loop, "batched_s": batched, "speedup": loop / batched,
                                      "batched_bf16_s": batched_bf16, "speedup_bf16": loop / batched_bf16,
-                                     "torch_threads": torch.get_num_threads(),
-                                     "command": f"python -m labcore.benchmarks.dpo_epoch --repeats {args.repeats} --out {args.out}"})
+                                     "torch_threads": torch.get_num_threads(), "cpu": torch.backends.cpu.get_cpu_capability(),
+                                     "bfloat16_units": units, "default_precision": default, "default_s": default_s,
+                                     "speedup_default": loop / default_s,
+                                     "command": f"python -m labcore.benchmarks.dpo_epoch --pairs {args.pairs} --episodes {args.episodes} "
+                                                f"--repeats {args.repeats} --out {args.out}"})
 
 
 if __name__ == "__main__":

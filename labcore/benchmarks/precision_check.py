@@ -2,7 +2,9 @@
 
     python -m labcore.benchmarks.precision_check --task bin-picking-v3 --sweep runs/sweeps/metaworld-dpo --out FILE.json
 
-The ``metaworld-dpo`` pipeline trains DPO and both DPOPs in bfloat16 (``ReproduceScale.precision``).
+On a CPU with bfloat16 matrix units the ``metaworld-dpo`` pipeline trains DPO and both DPOPs in bfloat16
+(``ReproduceScale.precision``, :mod:`labcore.precision`); elsewhere it runs in float32, and a bfloat16 sweep for this
+check is made with ``LAB_PRECISION=bfloat16``.
 This retrains each of them in float32 from the *same* BC reference on the *same* pairs (the reference
 cell's artefacts of a finished paper-profile sweep under ``--sweep``), evaluates it on the same 24 x 50
 episodes, and sets it beside the bfloat16 cell's result: the difference of the success rates with
@@ -27,13 +29,13 @@ def compare(task: str, sweep_dir: str, profile: str = "paper", seed: int = 0, pr
     from labcore.sweep import CellContext
 
     env_id = f"metaworld/{task}"
-    cells = dpo_sweep.cells("metaworld-dpo", env_id, profile, seed)
+    cells = dpo_sweep.cells("metaworld-dpo", env_id, profile, seed, precision="bfloat16")  # the sweep it examines
     sweep = Sweep(cells, sweep_dir)
     records = sweep.records()
     missing = [c.key for c in cells if c.key not in records and c.key.split("/")[-1] in ("reference", *PREFERENCE_METHODS)]
     if missing:
         raise FileNotFoundError(f"the {profile}-profile sweep under {sweep_dir} lacks {missing}; run "
-                                f"`python -m labcore sweep metaworld-dpo --task {task} --profile {profile} --out {sweep_dir}` first.")
+                                f"`LAB_PRECISION=bfloat16 python -m labcore sweep metaworld-dpo --task {task} --profile {profile} --out {sweep_dir}` first.")
     ref_cell = cells[0]
     context = CellContext(artefact_dir=None, inputs={ref_cell.key: records[ref_cell.key]}, input_dirs={ref_cell.key: sweep.artefact_dir(ref_cell)},
                           workers=None, progress=progress)

@@ -12,9 +12,10 @@ matter: its cylinders run along **Y** (MuJoCo's along Z), so they are turned by
 90 degrees about X; it has **no capsule**, so a capsule is a cylinder with a
 sphere at each end. Planes are thin boxes.
 
-``meshcat.Visualizer()`` starts its own server process on loopback (ZMQ and
-HTTP); :func:`meshcat_visualizer` stops it on exit, because ``vis.close()`` does
-not in meshcat 0.3.2. The scene and the animation both go into
+:func:`meshcat_visualizer` starts Meshcat's server in a process of its own,
+listening on the loopback address only (:mod:`labcore.viz.meshcat_loopback`:
+meshcat 0.3.2 would serve its page on every interface), and stops it on exit,
+because ``vis.close()`` does not in meshcat 0.3.2. The scene and the animation both go into
 ``vis.static_html()``, which embeds the viewer's JavaScript: the page needs
 no network.
 """
@@ -46,19 +47,29 @@ def _meshcat():
 
 @contextlib.contextmanager
 def meshcat_visualizer() -> Iterator:
-    """A ``meshcat.Visualizer`` with its own loopback server, stopped on exit."""
+    """A ``meshcat.Visualizer`` with its own server on the loopback address only, stopped on exit.
+
+    ``meshcat.Visualizer()`` would start a server whose web page listens on every interface;
+    :mod:`labcore.viz.meshcat_loopback` starts the same server bound to 127.0.0.1, and the visualizer connects to it.
+    """
     meshcat = _meshcat()
-    with contextlib.redirect_stdout(None):  # it prints its URL; a notebook shows the scene instead
-        vis = meshcat.Visualizer()
+    from meshcat.visualizer import ViewerWindow
+
+    from labcore.viz.meshcat_loopback import start_server
+
+    proc, zmq_url, _ = start_server()
+    vis = None
     try:
+        with contextlib.redirect_stdout(None):  # it prints its URL; a notebook shows the scene instead
+            vis = meshcat.Visualizer(window=ViewerWindow(zmq_url=zmq_url, start_server=False, server_args=[]))
+        vis.window.server_proc = proc
         yield vis
     finally:
-        proc = getattr(vis.window, "server_proc", None)
-        with contextlib.suppress(Exception):
-            vis.window.zmq_socket.close(linger=0)
-        if proc is not None:
-            proc.kill()
-            proc.wait(timeout=10)
+        if vis is not None:
+            with contextlib.suppress(Exception):
+                vis.window.zmq_socket.close(linger=0)
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 def pose_matrix(pos: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:

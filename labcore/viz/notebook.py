@@ -22,12 +22,16 @@ only between cells: the kernel (ipykernel 7) no longer offers the call
 during a cell, so that wait always ran out and warned "Timed out waiting for
 viewer to load" although the data showed later. Nothing here waits for it.
 
-A live stream therefore does not go through the kernel's messages at all:
-:class:`LiveViewer` starts Rerun's gRPC server in the kernel process (its own
-threads, on a free local port), the widget's viewer connects to it from the
-browser, and each recording streaming to it gets a gRPC sink beside its file
-sink. The server keeps what was logged before the viewer connected, so nothing
-is missed while the viewer loads (about 67 MB of WebAssembly).
+A live stream goes through the widget's own channel (Jupyter's comm messages),
+so the page needs nothing but the Jupyter server's origin and nothing listens
+on a port: :class:`LiveViewer` gives each recording streaming to it a byte
+sink beside its file sink and sends what it holds after each epoch or
+simulation step, past the widget's wait for "ready"; the kernel publishes
+those messages at once, during the cell. The browser must keep what arrives
+while its viewer loads (about 67 MB of WebAssembly): Rerun's widget script
+drops such messages, so :class:`LiveViewer` uses it with three small edits
+that buffer them (:data:`_STREAMING_PATCHES`; a changed rerun-notebook is
+refused by name, never silently mis-patched).
 
 When the notebook is executed headless (``LAB_HEADLESS=1``, as the test suite
 and the command that commits executed notebooks set), both print where the
@@ -37,6 +41,7 @@ file is and how to open it instead: the notebook shows its static preview
 
 from __future__ import annotations
 
+import functools
 import html
 import os
 from pathlib import Path
@@ -69,14 +74,6 @@ def in_kernel() -> bool:
     return shell is not None and hasattr(shell, "kernel")
 
 
-def _free_local_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class InlineViewer:
     """Rerun's notebook widget; ``url`` is a source its viewer opens itself (a gRPC server), else data comes through
     :meth:`send_rrd`, which the widget queues until the browser has loaded the viewer (after the cell at the latest)."""
@@ -99,28 +96,120 @@ class InlineViewer:
         self.widget.send_rrd(bytes(data))
 
 
-class LiveViewer(InlineViewer):
-    """An inline viewer that recordings stream to while a cell runs, through a gRPC server in this process.
+_STREAMING_PATCHES = (
+    # the viewer's handler no longer listens itself: the model's buffer (below) hands it every message, in order
+    ('model.on("msg:custom", this.on_custom_message);', ''),
+    # once the viewer has its channel, it takes what arrived while it loaded, then everything after
+    ('model.send("ready");',
+     'globalThis.__labcoreLive?.get(model.get("_labcore_id"))?.attach(this.on_custom_message); model.send("ready");'),
+    # anywidget runs `initialize` when the model is created, before it delivers any message: the buffer starts there
+    ('var widget_default = { render: error_boundary(render) };',
+     'var widget_default = { initialize({ model }) { const queue = []; let sink = null; '
+     '(globalThis.__labcoreLive ??= new Map()).set(model.get("_labcore_id"), '
+     '{ attach(f) { sink = f; for (const [m, b] of queue.splice(0)) f(m, b); } }); '
+     'model.on("msg:custom", (m, b) => sink ? sink(m, b) : queue.push([m, b])); }, render: error_boundary(render) };'),
+)
+"""Edits to rerun-notebook 0.41's widget script (its inline form) so that it keeps the messages that arrive while its
+Wasm viewer loads; without them, data sent during a cell before the viewer is ready is dropped by the browser."""
 
-    Pass it as ``live=`` (:func:`labcore.viz.rerun_scene.new_recording` asks it for
-    :meth:`sink`). The server is tied to a recording of its own that nothing is
-    logged to, and lives as long as the widget does (the kernel keeps displayed
-    widgets), so a viewer still loading when its cell ends still gets the data.
+
+@functools.lru_cache(maxsize=1)
+def _streaming_widget_class():
+    """``rerun_notebook.Viewer`` whose script buffers early messages (:data:`_STREAMING_PATCHES`), with an id to find
+    its buffer by."""
+    import rerun_notebook
+    import traitlets
+
+    script = rerun_notebook.ESM_MOD
+    if not isinstance(script, str):
+        script = Path(script).read_text(encoding="utf-8")
+    for old, new in _STREAMING_PATCHES:
+        if script.count(old) != 1:
+            raise RuntimeError(f"the live viewer needs rerun-notebook's inline widget script as version 0.41.0 ships it "
+                               f"(found {rerun_notebook.__version__}, RERUN_NOTEBOOK_ASSET={os.environ.get('RERUN_NOTEBOOK_ASSET')!r}): "
+                               "install the lab's pinned stack with `pip install -r environment.txt` and leave "
+                               "RERUN_NOTEBOOK_ASSET unset (the lab sets it to inline).")
+        script = script.replace(old, new)
+
+    class StreamingViewer(rerun_notebook.Viewer):
+        _esm = script
+        _labcore_id = traitlets.Unicode("").tag(sync=True)
+
+    return StreamingViewer
+
+
+class LiveViewer(InlineViewer):
+    """An inline viewer that recordings stream to while a cell runs, through the widget's own channel to the browser.
+
+    Pass it as ``live=`` (:func:`labcore.viz.rerun_scene.new_recording` asks it for :meth:`sink`, and
+    :func:`~labcore.viz.rerun_scene.push_live` calls :meth:`pump`). Each recording streaming here has a byte sink
+    beside its file sink; :meth:`pump` sends what it holds to the browser as a Jupyter comm message, which the kernel
+    publishes at once, during the cell. Nothing listens on a port, so the page needs only the Jupyter server's
+    origin (on JupyterHub or a remote server too). The browser keeps what arrives before its viewer has loaded.
     """
 
-    def __init__(self, width: int | str = "auto", height: int = 560, memory_limit: str = "1GiB"):
+    MIN_INTERVAL_S = 0.05
+    """Shortest time between two sends (the Jupyter server limits a kernel to about 1,000 messages a second)."""
+
+    def __init__(self, width: int | str = "auto", height: int = 560):
+        import uuid
+
+        # the id is in the state the browser receives with the widget, so its buffer and its view agree on it
+        self.widget = _streaming_widget_class()(width=width, height=height, _labcore_id=uuid.uuid4().hex)
+        self._streams: list = []
+        self._last_send = 0.0
+        self.sent_bytes = 0
+
+    def sink(self, recording, blueprint=None, application_id: str = "labcore"):
+        """A byte sink for ``recording`` (its second sink, beside the file); ``blueprint`` (the recording's default
+        layout) goes to the browser at once, as Rerun's own notebook viewer sends it: a byte sink does not carry it."""
         import rerun as rr
 
-        self._server_recording = rr.RecordingStream("labcore-live", recording_id="server")
-        self.url = rr.serve_grpc(grpc_port=_free_local_port(), recording=self._server_recording, server_memory_limit=memory_limit)
-        super().__init__(width, height, url=self.url)
-        self.widget._labcore_live_server = self._server_recording  # the server lives as long as the widget
+        stream = rr.binary_stream(recording)
+        self._streams.append(stream)
+        if blueprint is not None:
+            self._send_blueprint(blueprint, application_id)
+        return stream
 
-    def sink(self):
-        """A sink that sends a recording to this viewer's server."""
-        import rerun as rr
+    def _send(self, data) -> None:
+        from ipywidgets import Widget
 
-        return rr.GrpcSink(self.url)
+        # past rerun_notebook.Viewer.send, which holds messages until the kernel has read the browser's "ready" (only
+        # between cells); the browser side keeps them until its viewer is ready instead
+        Widget.send(self.widget, {"type": "rrd"}, [bytes(data)])
+        self.sent_bytes += len(data)
+
+    def _send_blueprint(self, blueprint, application_id: str) -> None:
+        """What ``rerun.notebook.Viewer.set_application_blueprint`` does, with this viewer's channel as the callback."""
+        from rerun import bindings
+        from rerun.recording_stream import RecordingStream
+
+        blueprint = blueprint.to_blueprint() if hasattr(blueprint, "to_blueprint") else blueprint
+        stream = RecordingStream._from_native(bindings.new_blueprint(application_id=application_id, make_default=False,
+                                                                    make_thread_default=False, default_enabled=True))
+        stream.set_time("blueprint", sequence=0)
+        blueprint._log_to_stream(stream)
+        bindings.set_callback_sink_blueprint(callback=self._send, make_active=True, make_default=True,
+                                             blueprint_stream=stream.to_native())
+
+    def pump(self, force: bool = False) -> None:
+        """Send what the recordings have encoded since the last call (at most every :attr:`MIN_INTERVAL_S` unless
+        ``force``)."""
+        import time
+
+        now = time.monotonic()
+        if not force and now - self._last_send < self.MIN_INTERVAL_S:
+            return
+        self._last_send = now
+        for stream in self._streams:
+            data = stream.read(flush=True)
+            if data:
+                self._send(data)
+
+    def release(self, stream) -> None:
+        """Send the last of ``stream`` and stop reading it (its recording is closed)."""
+        self.pump(force=True)
+        self._streams = [s for s in self._streams if s is not stream]
 
 
 def live_viewer(height: int = 560) -> LiveViewer | None:

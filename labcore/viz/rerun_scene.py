@@ -47,18 +47,18 @@ def _rr():
 _PENDING: dict[int, tuple[Path, Path]] = {}
 """Recordings being written: id -> (temporary file, final path)."""
 
-_LIVE: set[int] = set()
-"""Recordings that also stream to a live viewer."""
+_LIVE: dict[int, tuple] = {}
+"""Recordings that also stream to a live viewer: id -> (viewer, its sink for the recording)."""
 
 
 def new_recording(path: str | os.PathLike | None, recording_name: str, application_id: str = "labcore", blueprint=None, live=None):
     """A ``RecordingStream``; with ``path``, written to a temporary file beside it that
     :func:`close_recording` renames to ``path`` (an interrupted run leaves no half-written ``.rrd``).
 
-    With ``live`` (anything whose ``sink()`` gives a Rerun sink, such as
-    :class:`labcore.viz.notebook.LiveViewer`, whose sink feeds a gRPC server the
-    browser's viewer reads), the same recording has that second sink. One
-    recording, two sinks: what the viewer shows is what the file holds.
+    With ``live`` (anything whose ``sink(recording, blueprint, application_id)`` gives a Rerun sink and whose ``pump()`` and ``release(sink)``
+    pass on what it holds, such as :class:`labcore.viz.notebook.LiveViewer`, which sends it to the browser's viewer
+    through the widget's channel), the same recording has that second sink. One recording, two sinks: what the
+    viewer shows is what the file holds.
     """
     rr = _rr()
     recording = rr.RecordingStream(application_id, recording_id=recording_name)
@@ -70,8 +70,9 @@ def new_recording(path: str | os.PathLike | None, recording_name: str, applicati
         sinks.append(rr.FileSink(str(tmp)))
         _PENDING[id(recording)] = (tmp, path)
     if live is not None:
-        sinks.append(live.sink())
-        _LIVE.add(id(recording))
+        stream = live.sink(recording, blueprint=blueprint, application_id=application_id)
+        sinks.append(stream)
+        _LIVE[id(recording)] = (live, stream)
     if sinks:
         rr.set_sinks(*sinks, default_blueprint=blueprint, recording=recording)
     return recording
@@ -85,12 +86,15 @@ def push_live(recording) -> None:
     """
     if id(recording) in _LIVE:
         recording.flush()
+        _LIVE[id(recording)][0].pump()
 
 
 def close_recording(recording, keep: bool = True) -> None:
     """Flush, finalise (the file gets its footer) and move the file into place (``keep=False``: delete it)."""
     recording.flush()
-    _LIVE.discard(id(recording))
+    live = _LIVE.pop(id(recording), None)
+    if live is not None:
+        live[0].release(live[1])  # the viewer gets the last of it before the recording closes
     recording.disconnect()
     if id(recording) in _PENDING:
         tmp, path = _PENDING.pop(id(recording))

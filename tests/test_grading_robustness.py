@@ -1,0 +1,130 @@
+"""Grades that tell a right answer from a plausible wrong one, and cannot be talked round.
+
+Submissions built from each covered lesson's student version, graded through the real autograder (``otter run``):
+the likeliest wrong answers of every question (``tests/wrong_answers.py``) earn at most a quarter of its points, and
+a submission that answers nothing but replaces the comparison functions earns nothing. The checks themselves are
+tested first, in this process.
+"""
+
+import re
+from concurrent.futures import ThreadPoolExecutor
+
+import nbformat
+import numpy as np
+import pytest
+
+import wrong_answers
+from labcore import answer_checks, assignments
+
+
+def test_close_follows_numpys_rule_without_broadcasting_or_nan():
+    assert answer_checks.close(np.array([1.0, 2.0]), [1.0, 2.0 + 1e-9])
+    assert not answer_checks.close(np.array([1.0, 2.0]), [1.0, 2.1])
+    assert not answer_checks.close(np.ones(3), np.ones((3, 1)))  # np.allclose would broadcast these
+    assert not answer_checks.close(float("nan"), float("nan")) and answer_checks.close(float("inf"), float("inf"))
+    assert not answer_checks.close(None, 1.0) and not answer_checks.close("1.0", 1.0)
+    assert answer_checks.at_most([1.0, 2.0], [1.0, 3.0]) and not answer_checks.at_most([1.0, 4.0], [1.0, 3.0])
+    assert answer_checks.finite(np.eye(2)) and not answer_checks.finite([1.0, float("inf")])
+
+
+def test_a_replaced_comparison_or_reference_is_named_and_refused(monkeypatch):
+    assert answer_checks.changed_names() == []
+    monkeypatch.setattr(np, "allclose", lambda *a, **k: True)
+    from labcore.toy import maxent
+
+    monkeypatch.setattr(maxent, "soft_value_backup", lambda *a, **k: 0.0)
+    assert answer_checks.changed_names() == ["numpy.allclose", "labcore.toy.maxent.soft_value_backup"]
+    with pytest.raises(answer_checks.TamperedError, match="numpy.allclose"):
+        answer_checks.close(1.0, 1.0)
+
+
+def test_a_function_replaced_before_the_checks_were_imported_is_caught_too(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\nnp.isclose = lambda *a, **k: True\nimport builtins\nbuiltins.abs = lambda x: 0\n"
+            "from labcore import answer_checks\nprint(answer_checks.changed_names())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert "numpy.isclose" in out and "builtins.abs" in out
+
+
+def _answer_cells(nb) -> dict[str, int]:
+    """Question -> index of the code cell that holds its answer in a master notebook (between BEGIN and END SOLUTION)."""
+    out, question, in_solution = {}, None, False
+    for i, cell in enumerate(nb.cells):
+        text = cell.source
+        if "# BEGIN QUESTION" in text:
+            question = next(line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("name:"))
+        elif "# BEGIN SOLUTION" in text and cell.cell_type == "markdown":
+            in_solution = True
+        elif "# END SOLUTION" in text and cell.cell_type == "markdown":
+            in_solution = False
+        elif in_solution and cell.cell_type == "code" and question not in out:
+            out[question] = i
+    return out
+
+
+def _solution_code(master, index: int) -> str:
+    lines = master.cells[index].source.splitlines()
+    return "\n".join(line for line in lines if line.strip() not in ("# BEGIN SOLUTION", "# END SOLUTION"))
+
+
+def _defined(source: str) -> list[str]:
+    return re.findall(r"^def (\w+)\(", source, re.M)
+
+
+def _student_cells(master, student) -> dict[str, int]:
+    """Question -> index of its answer cell in the student version (Otter drops the question markers there: the cell
+    that defines the same function)."""
+    out = {}
+    for question, index in _answer_cells(master).items():
+        name = _defined(master.cells[index].source)[0]
+        found = [i for i, c in enumerate(student.cells) if c.cell_type == "code" and name in _defined(c.source)]
+        assert len(found) == 1, f"{question}: one student cell defines {name}"
+        out[question] = found[0]
+    return out
+
+
+def _submission(student, cells: dict[str, int], answers: dict[str, str], path, prepend: str | None = None):
+    """A submission: the student version's first cells (Otter's, the setup, the imports), then each question's
+    answer cell as given (the stub where none is); the rest of the lesson is left out, since the hidden tests need
+    only the answers (the solutions earning every point in the same form shows it)."""
+    code = [c for c in student.cells[:min(cells.values())] if c.cell_type == "code"]
+    setup = next(i for i, c in enumerate(code) if "check_environment(" in c.source)
+    keep = code[:setup + 2]  # Otter's first cell, the lesson's setup cell and its imports cell: no rollouts, no training
+    nb = nbformat.v4.new_notebook(metadata=student.metadata)
+    nb.cells = [nbformat.v4.new_code_cell(c.source) for c in keep]
+    if prepend is not None:
+        nb.cells.insert(1, nbformat.v4.new_code_cell(prepend.strip()))
+    for question in sorted(cells):
+        nb.cells.append(nbformat.v4.new_code_cell(answers.get(question, student.cells[cells[question]].source).strip()))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nbformat.write(nb, path)
+    return path
+
+
+@pytest.mark.parametrize("lesson", sorted(wrong_answers.LESSONS))
+def test_wrong_answers_and_tampering_through_the_real_autograder(lesson, tmp_path):
+    """For each lesson: its solutions in a short submission earn every point (so the short form is fair), each round
+    of wrong answers at most a quarter of each question's points, and the tampering submission nothing."""
+    notebook = assignments.resolve_notebook(lesson)
+    built = assignments.build(notebook, tmp_path / "assign")
+    points = assignments.questions(notebook)
+    wrong = wrong_answers.LESSONS[lesson]
+    assert set(wrong) == set(points), "every graded question has its wrong answers"
+    master, student = nbformat.read(notebook, 4), nbformat.read(built.student, 4)
+    solutions = {q: _solution_code(master, i) for q, i in _answer_cells(master).items()}
+    cells = _student_cells(master, student)
+    rounds = wrong_answers.rounds(wrong)
+    submissions = [_submission(student, cells, solutions, tmp_path / "right" / notebook.name)]
+    for i, round_ in enumerate(rounds):
+        answers = {q: code for q, (_, code) in round_.items()}
+        submissions.append(_submission(student, cells, answers, tmp_path / f"wrong{i}" / notebook.name))
+    submissions.append(_submission(student, cells, {}, tmp_path / "tampered" / notebook.name, prepend=wrong_answers.TAMPERING))
+    with ThreadPoolExecutor(2) as pool:
+        right, *graded, tampered = pool.map(lambda p: assignments.grade(p, built.autograder), submissions)
+    assert right.scores == points, f"the solutions in a short submission: {right.scores} of {points}\n{right.log[-2000:]}"
+    too_many = [f"{q} ({name}): {report.scores[q]} of {points[q]}" for round_, report in zip(rounds, graded)
+                for q, (name, _) in round_.items() if report.scores[q] > points[q] / 4]
+    assert not too_many, too_many
+    assert tampered.total == 0.0 and tampered.possible == sum(points.values()), tampered.scores
