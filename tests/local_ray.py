@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from labcore.sweep import RAY_ENV
+from sockets import processes as _processes
 
 OBJECT_STORE_BYTES = 100_000_000  # Ray reserves 7.5 GB per node by default
 
@@ -28,22 +29,6 @@ def _free_port(host: str) -> int:
     with socket.socket() as s:
         s.bind((host, 0))
         return s.getsockname()[1]
-
-
-def _processes() -> dict[int, tuple[int, str]]:
-    """pid -> (parent pid, command line) of every process we can read."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        ppid = int(stat[stat.rindex(")") + 2:].split()[1])
-        out[int(entry.name)] = (ppid, cmdline)
-    return out
 
 
 class LocalRayCluster:

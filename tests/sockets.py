@@ -1,4 +1,23 @@
-"""The TCP sockets a process listens on (read from Linux's /proc), for the tests that nothing listens beyond loopback."""
+"""Processes and the TCP sockets they listen on, read from Linux's /proc: for the tests that stop what they started
+and check that nothing listens beyond loopback."""
+
+from pathlib import Path
+
+
+def processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, command line) of every process we can read."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+        out[int(entry.name)] = (ppid, cmdline)
+    return out
 
 
 def listening(pid: int) -> list[str]:

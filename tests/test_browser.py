@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sockets import listening, loopback
+from sockets import listening, loopback, processes
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 # software WebGL (SwiftShader) and no background traffic: the probe of this machine needs all of these
@@ -143,18 +143,7 @@ def jupyterlab(tmp_path_factory):
 
 def _kernels_of(server_pid: int) -> list[int]:
     """The process ids of the kernels a Jupyter server started (its children running ipykernel)."""
-    kernels = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if int(stat[stat.rindex(")") + 2:].split()[1]) == server_pid and "ipykernel" in cmdline:
-            kernels.append(int(entry.name))
-    return kernels
+    return [pid for pid, (parent, cmdline) in processes().items() if parent == server_pid and "ipykernel" in cmdline]
 
 
 def _coloured(pixels: np.ndarray) -> np.ndarray:
