@@ -20,6 +20,9 @@ $(STAMP): environment.txt pyproject.toml
 	$(BIN)/python -m pip install --disable-pip-version-check -q --no-deps -e .
 	@# Rerun's documented opt-out of its usage statistics (the viewers send them; `rerun analytics details` says what)
 	$(BIN)/rerun analytics disable >/dev/null || echo "could not switch Rerun's usage statistics off: run '$(BIN)/rerun analytics disable'"
+	@# JupyterLab's documented switch for its news and update prompt (the plugin that asks "Would you like to get notified
+	@# about official Jupyter news?"); written into the virtual environment, not the user's settings
+	$(BIN)/jupyter labextension disable --level=sys_prefix "@jupyterlab/apputils-extension:announcements" >/dev/null 2>&1 || echo "could not switch JupyterLab's news prompt off"
 	@touch $@
 
 # Rooted at the checkout, so runs/ (recordings, datasets) and assets/ are in the file browser; opens on lesson 01.

@@ -47,7 +47,9 @@ GUARDED = (
     "labcore.policies.squashed_gaussian_log_density", "labcore.labels.return_labels", "labcore.labels.Teacher",
     "labcore.objectives.dpo_loss", "labcore.objectives.dpop_loss", "labcore.toy.gaussian_dpo.dpo_margin_1d",
     "labcore.objectives.lookahead_kl", "labcore.objectives.ppl_score", "labcore.objectives.biased_preference_loss",
-    "torch.autograd.gradcheck", "torch.nn.functional.logsigmoid", "torch.tanh", "torch.rand", "torch.tensor",
+    "labcore.sac.soft_q_target", "labcore.pebble.knn_state_entropy",
+    "torch.autograd.gradcheck", "torch.nn.functional.logsigmoid", "torch.tanh", "torch.rand", "torch.randn", "torch.tensor",
+    "torch.zeros", "torch.ones", "torch.full", "torch.arange", "torch.sigmoid", "torch.Generator", "numpy.sqrt",
     "scipy.stats.binomtest", "scipy.integrate.quad", "scipy.special.expit",
 )
 """``module.attribute`` names the checks and the lessons' tests rely on."""

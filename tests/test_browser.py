@@ -218,6 +218,7 @@ def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inl
     if os.environ.get("LAB_BROWSER_SHOTS"):
         matplotlib.image.imsave(Path(os.environ["LAB_BROWSER_SHOTS"]) / "scene.png", scene)
     text = outputs()
+    shown = page.inner_text("body")  # everything on screen, notifications included
     kernels = _kernels_of(server_pid)
     kernel_sockets = {pid: listening(pid) for pid in kernels}  # while the kernel still holds its viewer and recordings
     page.close()
@@ -230,6 +231,8 @@ def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inl
     # neither the viewer nor JupyterLab phoned home (telemetry, version checks, news)
     outside = [u for u in requests if not u.startswith((base, "data:", "blob:"))]
     assert outside == [], outside
+    # and it did not ask the student about Jupyter's news (`make install` switches that prompt off)
+    assert "Jupyter news" not in shown, "JupyterLab asked about its news: run `make install` (it disables the announcements plugin)"
     during = [(e, c) for e, c in curves if 0 <= e < 24]
     print(f"JupyterLab: viewer on screen after {loaded:.0f} s; share of the plots' width the curves reach, by epoch {[(e, round(c, 4)) for e, c in during]}; "
           f"whole test {time.monotonic() - started:.0f} s")

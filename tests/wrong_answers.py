@@ -359,12 +359,54 @@ def share_at_limits(actions, tolerance=1e-3):
     },
 }
 
-LESSONS = {"01": LESSON_01, "02": LESSON_02, "03": LESSON_03, "06": LESSON_06}
-"""Lesson number -> its questions' wrong answers, graded by the suite."""
+LESSON_07 = {
+    "q1": {
+        "max of the two critics in place of min": """
+def soft_q_target(reward, done, next_q1, next_q2, next_log_prob, alpha, discount):
+    return reward + discount * (1.0 - done) * (torch.maximum(next_q1, next_q2) - alpha * next_log_prob)
+""",
+        "the entropy term's sign flipped (+alpha log pi)": """
+def soft_q_target(reward, done, next_q1, next_q2, next_log_prob, alpha, discount):
+    return reward + discount * (1.0 - done) * (torch.minimum(next_q1, next_q2) + alpha * next_log_prob)
+""",
+        "the end of an episode ignored (no 1 - d)": """
+def soft_q_target(reward, done, next_q1, next_q2, next_log_prob, alpha, discount):
+    return reward + discount * (torch.minimum(next_q1, next_q2) - alpha * next_log_prob)
+""",
+    },
+    "q2": {
+        "the state itself counted as its nearest neighbour (k, not k + 1)": """
+def knn_reward(obs, all_obs, k):
+    return torch.kthvalue(torch.cdist(obs, all_obs), k, dim=1).values
+""",
+        "the mean distance to the k nearest, not the k-th": """
+def knn_reward(obs, all_obs, k):
+    return torch.topk(torch.cdist(obs, all_obs), k + 1, dim=1, largest=False).values[:, 1:].mean(dim=1)
+""",
+        "squared distances": """
+def knn_reward(obs, all_obs, k):
+    return torch.kthvalue(torch.cdist(obs, all_obs) ** 2, k + 1, dim=1).values
+""",
+    },
+    "q3": {
+        "torch's default std (divided by M - 1)": """
+def disagreement_score(logits):
+    return torch.sigmoid(logits).std(dim=0)
+""",
+        "the std of the logits, not of the probabilities": """
+def disagreement_score(logits):
+    return logits.std(dim=0, unbiased=False)
+""",
+        "the variance in place of the std": """
+def disagreement_score(logits):
+    return torch.sigmoid(logits).var(dim=0, unbiased=False)
+""",
+    },
+}
 
-PENDING = {"04": LESSON_04, "05": LESSON_05}
-"""Written but not graded yet: these lessons' tests are still partial-credit ``np``/``torch.allclose`` tests, and making
-them all or nothing means executing the lessons again in ``lab`` (18 and 19 minutes). Lesson 07 has none yet."""
+LESSONS = {"01": LESSON_01, "02": LESSON_02, "03": LESSON_03, "04": LESSON_04, "05": LESSON_05, "06": LESSON_06,
+           "07": LESSON_07}
+"""Lesson number -> its autograded questions' wrong answers, graded by the suite (lesson 05's q2 is graded by hand)."""
 
 TAMPERING = '''
 import numpy as np
