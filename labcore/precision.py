@@ -28,16 +28,7 @@ def bfloat16_units() -> bool:
     """Whether this CPU has bfloat16 matrix units (AMX tiles or AVX512-BF16), as PyTorch detects them."""
     import torch
 
-    cpu = getattr(torch, "cpu", None)
-    probes = [getattr(cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
-    if any(callable(p) for p in probes):
-        return any(bool(p()) for p in probes if callable(p))
-    try:  # an older PyTorch without the probes: the kernel's CPU flags
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            flags = set(f.read().split())
-    except OSError:
-        return False
-    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 
 def machine_precision() -> str:

@@ -75,15 +75,15 @@ def in_kernel() -> bool:
 
 
 class InlineViewer:
-    """Rerun's notebook widget; ``url`` is a source its viewer opens itself (a gRPC server), else data comes through
-    :meth:`send_rrd`, which the widget queues until the browser has loaded the viewer (after the cell at the latest)."""
+    """Rerun's notebook widget; data comes through :meth:`send_rrd`, which the widget queues until the browser has
+    loaded the viewer (after the cell at the latest)."""
 
-    def __init__(self, width: int | str = "auto", height: int = 560, url: str | None = None):
+    def __init__(self, width: int | str = "auto", height: int = 560):
         try:
             import rerun_notebook
         except ImportError as err:
             raise ImportError("rerun-notebook is not installed; install the lab's pinned stack with `pip install -r environment.txt`.") from err
-        self.widget = rerun_notebook.Viewer(width=width, height=height, url=url)
+        self.widget = rerun_notebook.Viewer(width=width, height=height)
 
     def display(self) -> None:
         """Show the viewer in the cell's output (it loads in the browser while the kernel goes on)."""
