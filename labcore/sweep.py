@@ -122,12 +122,49 @@ def _without_timings(value):
     return value
 
 
+FINGERPRINT_DIGITS = 12
+"""Significant digits a float keeps in a result's fingerprint. A sum taken in another order (numpy's ``corrcoef`` on
+another BLAS or thread count) changes a value's last bits, not its twelfth digit; a cell that reproduces its numbers
+to these digits has reproduced its result, and the cells computed from it stay current."""
+ROUNDED = f"r{FINGERPRINT_DIGITS}:"
+"""Prefix of a fingerprint of rounded floats; a stamp without it is an exact fingerprint from before rounding."""
+
+
+def _rounded(value):
+    """``value`` with every float rounded to :data:`FINGERPRINT_DIGITS` significant digits (ints and bools untouched)."""
+    if isinstance(value, float):
+        return float(f"{value:.{FINGERPRINT_DIGITS}g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return value
+
+
+def _kept(record: dict, hash_field: str) -> dict:
+    return _without_timings({k: v for k, v in record.items() if k not in RUNNER_FIELDS and k != hash_field})
+
+
 def result_fingerprint(record: dict, hash_field: str = "cell_hash") -> str:
-    """sha256 (16 hex digits) of what a cell computed: its result without the runner's fields, its hash field and its
-    timings (keys ending in ``_s``). Two runs of a cell agree on it exactly when their numbers agree."""
-    kept = {k: v for k, v in record.items() if k not in RUNNER_FIELDS and k != hash_field}
-    text = json.dumps(_without_timings(kept), sort_keys=True)
+    """``r12:`` and sha256 (16 hex digits) of what a cell computed: its result without the runner's fields, its hash
+    field and its timings (keys ending in ``_s``), floats rounded to :data:`FINGERPRINT_DIGITS` significant digits.
+    Two runs of a cell agree on it exactly when their numbers agree to those digits."""
+    text = json.dumps(_rounded(_kept(record, hash_field)), sort_keys=True)
+    return ROUNDED + hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def exact_fingerprint(record: dict, hash_field: str = "cell_hash") -> str:
+    """The fingerprint of result files stamped before floats were rounded (16 hex digits, every bit counts)."""
+    text = json.dumps(_kept(record, hash_field), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def fingerprint_matches(stamp: str, record: dict, hash_field: str = "cell_hash") -> bool:
+    """Whether ``record`` is the result a stored ``stamp`` names: rounded stamps compare rounded, earlier ones exactly
+    (a file stamped before rounding existed is never taken for more than it vouched for)."""
+    if stamp.startswith(ROUNDED):
+        return stamp == result_fingerprint(record, hash_field)
+    return stamp == exact_fingerprint(record, hash_field)
 
 
 def resolve_hashes(cells: list[Cell]) -> dict[str, str]:
@@ -302,11 +339,11 @@ class Sweep:
             return None
         used = _input_results(record) or {}
         for k in self.by_key[key].inputs:
-            now = self.fingerprint(k)
+            now = self.record(k)
             if now is None:
                 if self._stored(k) is not None:  # the input is there but stale: so is everything computed from it
                     return None
-            elif used.get(k) is not None and used[k] != now:
+            elif used.get(k) is not None and not fingerprint_matches(used[k], now, self.by_key[k].hash_field):
                 return None
         return record
 
@@ -331,6 +368,36 @@ class Sweep:
             stamped.append(cell.key)
         return stamped
 
+    def restamp(self, earlier: dict[str, list[dict]] | None = None) -> list[str]:
+        """Re-express the exact stamps (written before floats were rounded) as rounded fingerprints of the records they
+        name, wherever that record is known: the input's file as it is (whatever cell hash it carries: the stamp vouches
+        for its content), or one of ``earlier[key]`` (records of that input replaced since, e.g. from the repository's
+        history). The identity is the same, written the new way, so a remade input equal to it in every digit the
+        fingerprint keeps leaves the reader current, and one that differs still makes it stale. Returns the keys of the
+        files rewritten."""
+        earlier = earlier or {}
+        known: dict[str, dict[str, str]] = {}  # input key -> exact fingerprint -> rounded fingerprint of the same record
+        for key, cell in self.by_key.items():
+            try:
+                raw = json.loads(self.path(cell).read_text())
+            except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+                raw = None
+            for record in ([raw] if isinstance(raw, dict) else []) + list(earlier.get(key, [])):
+                known.setdefault(key, {})[exact_fingerprint(record, cell.hash_field)] = result_fingerprint(record, cell.hash_field)
+        changed = []
+        for cell in self.cells:
+            stored = self._stored(cell.key)
+            used = None if stored is None else _input_results(stored)
+            if not used:
+                continue
+            new = {k: known.get(k, {}).get(stamp, stamp) if isinstance(stamp, str) and not stamp.startswith(ROUNDED) else stamp
+                   for k, stamp in used.items()}
+            if new != used:
+                stored["sweep"] = dict(stored["sweep"], input_results=new)
+                write_json_atomic(self.path(cell), stored)
+                changed.append(cell.key)
+        return changed
+
     def artefacts_present(self, cell: Cell) -> bool:
         """The cell's artefact folder exists and was made with the result its file holds (a folder without a
         fingerprint, from before they were written, is taken as it is)."""
@@ -338,7 +405,10 @@ class Sweep:
         if folder is None or not folder.is_dir():
             return False
         mark = folder / ARTEFACT_FINGERPRINT
-        return not mark.is_file() or mark.read_text().strip() == self.fingerprint(cell.key)
+        if not mark.is_file():
+            return True
+        record = self.record(cell.key)
+        return record is not None and fingerprint_matches(mark.read_text().strip(), record, cell.hash_field)
 
     def dependants(self, key: str) -> list[Cell]:
         """Cells that read ``key``'s result, directly or through others, in study order."""
@@ -433,6 +503,9 @@ def run_sweep(cells: list[Cell], out, storage=None, ray_address: str | None = No
     stamped = sweep.adopt_unstamped()
     if stamped:
         print(f"{desc}: {len(stamped)} result file(s) from before input fingerprints stamped with their inputs' current results", flush=True)
+    restamped = sweep.restamp()
+    if restamped:
+        print(f"{desc}: {len(restamped)} result file(s) had their inputs' exact fingerprints written as rounded ones", flush=True)
     todo, skipped = sweep.to_run()
     report = SweepReport(cells=len(sweep.cells), skipped=skipped)
     where = "in this process" if ray_address is None else f"on the Ray cluster at {ray_address}"

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from labcore import sweep_check
-from labcore.sweep import Cell, Sweep, content_hash, resolve_hashes, result_fingerprint, run_sweep
+from labcore.sweep import Cell, Sweep, content_hash, exact_fingerprint, fingerprint_matches, resolve_hashes, result_fingerprint, run_sweep
 
 sys.path.insert(0, str(Path(__file__).parent))
 from local_ray import LocalRayCluster  # noqa: E402
@@ -150,6 +150,59 @@ def test_a_remade_input_that_comes_out_different_makes_the_cells_computed_from_i
     for key in ("total", "total/1", "total/2"):
         assert records[key]["sweep"]["input_results"] == {k: sweep.fingerprint(k) for k in ("draws/0", "draws/1")}
     assert run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False).ran == []
+
+
+def test_an_input_remade_equal_in_its_first_twelve_digits_keeps_its_readers_and_a_ninth_digit_does_not(tmp_path):
+    offset = tmp_path / "offset"
+    cells = sweep_check.cells(draws=2, n=30, totals=3, offset_file=str(offset))
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    sweep = Sweep(cells, tmp_path / "run", tmp_path / "store")
+    before = {k: sweep.record(k) for k in ("draws/0", "draws/1")}
+    sweep.path(sweep.by_key["total/2"]).unlink()  # a missing reader, so that the draws are made again
+    _forget_artefacts(tmp_path / "store")
+    offset.write_text("1e-15")  # the last bits change, as a sum taken in another order would change them
+    report = run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    after = {k: sweep.record(k) for k in ("draws/0", "draws/1")}
+    assert all(after[k]["mean"] != before[k]["mean"] for k in after), "the remade draws differ in their last bits"
+    assert all(result_fingerprint(after[k]) == result_fingerprint(before[k]) for k in after)
+    assert not fingerprint_matches(exact_fingerprint(before["draws/0"]), after["draws/0"]), "an exact stamp would not vouch for them"
+    assert report.complete and report.ran == ["draws/0", "draws/1", "total/2"], "the stored readers stay current"
+    offset.write_text("1e-9")  # a change in the ninth digit is a different result
+    _forget_artefacts(tmp_path / "store")
+    sweep.path(sweep.by_key["total/2"]).unlink()
+    assert run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False).ran == ["draws/0", "draws/1", "total", "total/1", "total/2"]
+
+
+def test_restamp_writes_exact_stamps_as_rounded_ones_of_the_same_records_and_a_real_difference_stays_stale(tmp_path):
+    cells = sweep_check.cells(draws=2, n=30, totals=4)
+    run_sweep(cells, tmp_path / "run", tmp_path / "store", progress=False)
+    sweep = Sweep(cells, tmp_path / "run", tmp_path / "store")
+    now = {k: sweep.record(k) for k in ("draws/0", "draws/1")}
+    last_bit = {k: dict(v, mean=v["mean"] * (1 + 2.0 ** -52)) for k, v in now.items()}  # an earlier run, one bit off
+    other = {k: dict(v, mean=v["mean"] + 1e-6) for k, v in now.items()}  # an earlier run that really differed
+    unknown = {k: dict(v, mean=v["mean"] * (1 + 2.0 ** -51)) for k, v in now.items()}  # one nobody kept
+    for key, stamps in (("total", now), ("total/1", last_bit), ("total/2", other), ("total/3", unknown)):
+        path = sweep.path(sweep.by_key[key])
+        record = json.loads(path.read_text())
+        record["sweep"]["input_results"] = {k: exact_fingerprint(v) for k, v in stamps.items()}
+        path.write_text(json.dumps(record))
+    assert sweep.record("total") is not None and all(sweep.record(k) is None for k in ("total/1", "total/2", "total/3"))
+    changed = sweep.restamp({k: [last_bit[k], other[k]] for k in now})
+    assert changed == ["total", "total/1", "total/2"], "a stamp naming a record nobody kept is left as it is"
+    assert sweep.record("total") is not None and sweep.record("total/1") is not None, "the last bit no longer counts"
+    assert sweep.record("total/2") is None and sweep.record("total/3") is None, "a real difference, or an unknown one, is still stale"
+    assert json.loads(sweep.path(sweep.by_key["total"]).read_text())["sweep"]["input_results"] == {k: result_fingerprint(v) for k, v in now.items()}
+    assert sweep.restamp() == [], "a second pass changes nothing"
+    # an input file whose cell hash has changed since still vouches for the content its readers' stamps name
+    draw = sweep.path(sweep.by_key["draws/0"])
+    record = json.loads(draw.read_text())
+    total4 = sweep.path(sweep.by_key["total/3"])
+    reader = json.loads(total4.read_text())
+    reader["sweep"]["input_results"] = {"draws/0": exact_fingerprint(record), "draws/1": result_fingerprint(now["draws/1"])}
+    total4.write_text(json.dumps(reader))
+    draw.write_text(json.dumps(dict(record, cell_hash="from-an-earlier-config")))
+    assert sweep.restamp() == ["total/3"]
+    assert json.loads(total4.read_text())["sweep"]["input_results"]["draws/0"] == result_fingerprint(record)
 
 
 def test_a_stale_result_is_not_merged_and_a_stranger_artefact_folder_is_not_used(tmp_path):
