@@ -111,13 +111,16 @@ def evaluate_actor(envs: GoalEnvironments, actor, episodes: int, seed: int, rng_
 class SegmentStore:
     """Segments of ``length`` steps cut from the learner's episodes: ``obs [N, H, obs_dim]``, ``actions [N, H, A]``,
     ``true_rewards [N, H]``, ``behaviour_log_prob [N, H]`` (the exact log-density of each executed action under the
-    policy that acted: the segment's policy label), and the round that produced each."""
+    policy that acted), ``label_mean`` and ``label_std [N, H, A]`` (that policy's pre-tanh Gaussian at each state: the
+    segment's policy label as a distribution, NaN where only the log-density is known), and the round that produced each."""
 
     length: int
     obs: list = field(default_factory=list)
     actions: list = field(default_factory=list)
     true_rewards: list = field(default_factory=list)
     behaviour_log_prob: list = field(default_factory=list)
+    label_mean: list = field(default_factory=list)
+    label_std: list = field(default_factory=list)
     round: list = field(default_factory=list)
     episode: list = field(default_factory=list)
     """The episode each segment was cut from (``-1`` for segments added one by one)."""
@@ -125,12 +128,20 @@ class SegmentStore:
     """Its position in that episode: segment ``j`` covers steps ``j H .. (j + 1) H - 1``."""
 
     def add_episode(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, log_prob: np.ndarray, round_index: int,
-                    episode_index: int = -1) -> int:
-        """Cut one episode (``obs [T, d]`` of the states acted in, ``actions [T, A]``, ``rewards [T]``, ``log_prob [T]``) into
-        consecutive non-overlapping segments; a shorter tail is dropped. Returns how many were added."""
+                    episode_index: int = -1, label_mean: np.ndarray | None = None, label_std: np.ndarray | None = None) -> int:
+        """Cut one episode (``obs [T, d]`` of the states acted in, ``actions [T, A]``, ``rewards [T]``, ``log_prob [T]``,
+        and the acting policy's pre-tanh ``label_mean``, ``label_std [T, A]`` if known) into consecutive non-overlapping
+        segments; a shorter tail is dropped. Returns how many were added."""
         T = len(actions)
         if not (len(obs) == len(rewards) == len(log_prob) == T):
             raise ValueError(f"an episode's arrays must have one entry per step; got {len(obs)}, {T}, {len(rewards)}, {len(log_prob)}.")
+        unknown = np.full(np.shape(actions), np.nan)
+        label_mean = unknown if label_mean is None else np.asarray(label_mean, np.float64)
+        label_std = unknown if label_std is None else np.asarray(label_std, np.float64)
+        if label_mean.shape != np.shape(actions) or label_std.shape != np.shape(actions):
+            raise ValueError(f"label_mean and label_std must be [T, A] like the actions {np.shape(actions)}; got {label_mean.shape}, {label_std.shape}.")
+        if np.any(label_std <= 0):
+            raise ValueError("label_std must be positive (NaN where unknown).")
         added = 0
         for start in range(0, T - self.length + 1, self.length):
             stop = start + self.length
@@ -138,17 +149,20 @@ class SegmentStore:
             self.actions.append(np.asarray(actions[start:stop], np.float32))
             self.true_rewards.append(np.asarray(rewards[start:stop], np.float64))
             self.behaviour_log_prob.append(np.asarray(log_prob[start:stop], np.float64))
+            self.label_mean.append(label_mean[start:stop])
+            self.label_std.append(label_std[start:stop])
             self.round.append(round_index)
             self.episode.append(episode_index)
             self.slot.append(start // self.length)
             added += 1
         return added
 
-    def add_segment(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, log_prob: np.ndarray, round_index: int = 0) -> int:
+    def add_segment(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, log_prob: np.ndarray, round_index: int = 0,
+                    label_mean: np.ndarray | None = None, label_std: np.ndarray | None = None) -> int:
         """Add one segment of exactly ``length`` steps; returns its index."""
         if not (len(obs) == len(actions) == len(rewards) == len(log_prob) == self.length):
             raise ValueError(f"a segment needs {self.length} steps in every array; got {len(obs)}, {len(actions)}, {len(rewards)}, {len(log_prob)}.")
-        self.add_episode(obs, actions, rewards, log_prob, round_index)
+        self.add_episode(obs, actions, rewards, log_prob, round_index, label_mean=label_mean, label_std=label_std)
         return len(self) - 1
 
     def __len__(self) -> int:
@@ -163,23 +177,28 @@ class SegmentStore:
         raise ValueError(f"query segments from 'latest' or 'all'; got {rounds!r}.")
 
 
-def segments_of_pairs(episodes, pairs) -> tuple[SegmentStore, np.ndarray]:
+def segments_of_pairs(episodes, pairs, squashed_gaussian_labels: bool = False) -> tuple[SegmentStore, np.ndarray]:
     """The segments a :class:`labcore.labels.SegmentPairs` names, cut from their :class:`labcore.rollouts.Episode` s into a
-    new store (executed actions, rewards, behaviour log-densities), and ``[P, 2]`` indices into it, one row per pair."""
+    new store (executed actions, rewards, behaviour log-densities), and ``[P, 2]`` indices into it, one row per pair.
+    ``squashed_gaussian_labels``: the episodes were played by squashed-Gaussian policies (an online learner's own
+    actor), so each step's recorded mean and std are the label's pre-tanh Gaussian; otherwise the label's distribution
+    is left unknown (a mixture's or a clipped Gaussian's mean and std are not a squashed Gaussian's)."""
     store, index = SegmentStore(int(pairs.length)), []
     for episode_ids, starts in zip(pairs.episode, pairs.start):
         row = []
         for e, s in zip(episode_ids, starts):
             ep, window = episodes[int(e)], slice(int(s), int(s) + int(pairs.length))
-            row.append(store.add_segment(ep.observations[window], ep.actions[window], ep.rewards[window], ep.log_prob[window]))
+            label = dict(label_mean=ep.action_mean[window], label_std=ep.action_std[window]) if squashed_gaussian_labels else {}
+            row.append(store.add_segment(ep.observations[window], ep.actions[window], ep.rewards[window], ep.log_prob[window], **label))
         index.append(row)
     return store, np.asarray(index, dtype=int)
 
 
-def twin_pairs(store: SegmentStore, current_round: int, n: int, rng: np.random.Generator) -> np.ndarray:
+def twin_pairs(store: SegmentStore, current_round: int, n: int, rng: np.random.Generator, distinct: bool = False) -> np.ndarray:
     """``n`` pairs of this round's segments that share their situation: the same slot of two *twin* episodes
     (episodes ``2k`` and ``2k + 1``, which start from the same goal and initial state); ``[n, 2]`` indices, each pair
-    in random order."""
+    in random order. ``distinct``: no pair twice (drawn without replacement; more than the round's twin groups is an
+    error), so that ``n`` queries are ``n`` different questions; otherwise drawn with replacement."""
     groups: dict[tuple[int, int], list[int]] = {}
     for i in store.indices("latest", current_round):
         if store.episode[i] >= 0:
@@ -187,9 +206,37 @@ def twin_pairs(store: SegmentStore, current_round: int, n: int, rng: np.random.G
     twins = [sorted(g) for _, g in sorted(groups.items()) if len(g) == 2]
     if not twins:
         raise ValueError("no twin segments in this round: twin pairing needs an even number of episodes per round.")
-    chosen = np.asarray(twins)[rng.integers(0, len(twins), size=n)]
+    if distinct and n > len(twins):
+        raise ValueError(f"{n} distinct twin queries asked of a round with {len(twins)} twin groups; ask fewer per round or collect more "
+                         "episodes per round.")
+    pick = rng.choice(len(twins), size=n, replace=False) if distinct else rng.integers(0, len(twins), size=n)
+    chosen = np.asarray(twins)[pick]
     swap = rng.random(n) < 0.5
     return np.where(swap[:, None], chosen[:, ::-1], chosen)
+
+
+def twin_groups_per_round(episodes_per_round: int, max_episode_steps: int, segment: int) -> int:
+    """How many distinct twin queries one round can ask: twin pairs of episodes times segment slots per episode."""
+    return (episodes_per_round // 2) * (max_episode_steps // segment)
+
+
+def distinct_pairs(candidates: np.ndarray, n: int, rng: np.random.Generator, asked: set | None = None) -> np.ndarray:
+    """``n`` pairs of distinct segments from ``candidates``, no two the same unordered pair and none in ``asked`` (a set of
+    ``(i, j)`` with ``i < j``, updated in place): uniform over the pairs not yet asked; ``[n, 2]`` indices in random order."""
+    candidates = np.asarray(candidates)
+    asked = set() if asked is None else asked
+    m = len(candidates)
+    free = m * (m - 1) // 2 - sum(1 for i, j in asked if i in set(candidates.tolist()) and j in set(candidates.tolist()))
+    if n > free:
+        raise ValueError(f"{n} new pairs asked of {m} segments with {free} pairs not yet asked.")
+    out: list[tuple[int, int]] = []
+    while len(out) < n:
+        i, j = rng.choice(candidates, size=2, replace=False)
+        key = (int(min(i, j)), int(max(i, j)))
+        if key not in asked:
+            asked.add(key)
+            out.append((int(i), int(j)))
+    return np.asarray(out, dtype=int).reshape(n, 2)
 
 
 def uniform_pairs(candidates: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -11,10 +11,14 @@ The loop, one round at a time:
 3. make ``updates_per_round`` gradient steps on minibatches of every answered
    pair so far, with
 
-   * PPL: ``S(sigma) = sum_t gamma^t alpha [log pi_theta(a_t|s_t) - sum_{k=1..L} gamma^k KL_hat_{t+k}]``,
-     ``KL_hat_t = log mu_sigma(a_t|s_t) - log pi_theta(a_t|s_t)`` (the one-sample
-     estimate at the recorded action, :func:`labcore.objectives.kl_one_sample`),
-     loss :func:`labcore.objectives.ppl_pair_loss`;
+   * PPL: ``S(sigma) = sum_t gamma^t alpha [log pi_theta(a_t|s_t) - sum_{k=1..L} gamma^k KL_{t+k}]``
+     with ``KL_t = KL(mu_sigma(.|s_t) || pi_theta(.|s_t))``, loss :func:`labcore.objectives.ppl_pair_loss`. The
+     acting policy is a squashed Gaussian, so its label is stored as the pre-tanh mean and std at each state and
+     ``KL_t`` taken in closed form (``kl='exact'``): ``tanh`` is a bijection, so the KL of two squashed Gaussians is
+     that of their pre-tanh Gaussians (:func:`labcore.objectives.gaussian_kl`), and its gradient depends on the
+     label. ``kl='one_sample'`` is the earlier estimate ``log mu_sigma(a_t|s_t) - log pi_theta(a_t|s_t)`` at the
+     recorded action (:func:`labcore.objectives.kl_one_sample`), whose pi-dependent part is the label-free
+     ``-log pi_theta(a_t|s_t)``: the label only adds a constant;
    * CPL: ``S(sigma) = alpha sum_t log pi_theta(a_t|s_t)``;
 
    both through :func:`labcore.objectives.biased_preference_loss`, ``y softplus(-(S_a - lambda S_b)) + (1 - y)
@@ -29,9 +33,13 @@ actions); the teacher compares returns, and the return of a randomly placed
 segment mostly says when and where it was cut (notebook 04), which twins rule
 out for the first slot and reduce for the later ones. ``pairing='uniform'``
 draws any two segments of the latest round (``query_from='latest'``: they carry
-the labels of the policy now acting) or of all rounds (``'all'``). Every
-answered pair stays in the training set
-(old pairs keep their old labels, which is exactly what the KL term is for);
+the labels of the policy now acting) or of all rounds (``'all'``);
+``distinct_queries`` asks no pair twice, so that the feedback budget counts
+different questions. By default every answered pair stays in the training set
+(old pairs keep their old labels, which is exactly what the KL term is for) and
+minibatches are drawn from all of them; ``replay_window`` keeps only the most
+recent answered pairs (B-Pref queries only its last 100 episodes), so that the
+pairs of the policy now acting are not swamped by the first rounds';
 both scores share CPL's conservative bias and PPL looks ``lookahead = 1`` step
 ahead, as in notebook 04's study, so that only the score differs; the policy is
 the squashed Gaussian of :mod:`labcore.sac` (state-dependent std, log-std
@@ -47,12 +55,15 @@ import numpy as np
 import torch
 
 from labcore.labels import Teacher
-from labcore.objectives import biased_preference_loss, kl_one_sample, ppl_pair_loss
-from labcore.online import (GoalEnvironments, LearningCurve, OnlineRun, SegmentStore, episode_seed, evaluate_actor, training_env_kwargs, twin_pairs,
-                            uniform_pairs)
+from labcore.objectives import biased_preference_loss, gaussian_kl, kl_one_sample, ppl_pair_loss
+from labcore.online import (GoalEnvironments, LearningCurve, OnlineRun, SegmentStore, distinct_pairs, episode_seed, evaluate_actor,
+                            training_env_kwargs, twin_groups_per_round, twin_pairs, uniform_pairs)
 from labcore.sac import SquashedGaussianActor
 
 ONLINE_METHODS = ("ppl", "cpl")
+ONLINE_KL = ("exact", "one_sample")
+"""How online PPL's per-step KL is computed: in closed form from the stored label (the acting policy's pre-tanh
+Gaussian), or the one-sample estimate at the recorded action."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,17 @@ class OnlinePreferenceConfig:
     """Steps between evaluations (at the end of the round that crosses it)."""
     eval_episodes: int = 10
     """Deterministic episodes per evaluation."""
+    kl: str = "one_sample"
+    """PPL's per-step KL (``ONLINE_KL``): ``exact``, the closed form from the stored label, whose gradient depends on
+    the label; ``one_sample``, the earlier estimate at the recorded action, which adds only a constant to the
+    label-free score."""
+    replay_window: int = 0
+    """Answered pairs minibatches are drawn from: the most recent ``replay_window`` (0: every pair answered so far)."""
+    distinct_queries: bool = False
+    """Ask no pair twice (twins drawn without replacement: ``queries_per_round`` must not exceed the round's twin
+    groups, ``twin_groups_per_round``); otherwise queries are drawn with replacement and some repeat."""
+    updates_per_step: float = 0.0
+    """Gradient steps per environment step of the round (``round(updates_per_step * steps)``); 0: ``updates_per_round``."""
 
     def __post_init__(self) -> None:
         if self.pairing not in ("twins", "uniform"):
@@ -111,15 +133,42 @@ class OnlinePreferenceConfig:
             raise ValueError(f"segments ({self.segment} steps) cannot be longer than episodes ({self.max_episode_steps}).")
         if min(self.episodes_per_round, self.updates_per_round, self.batch_size, self.queries_per_round) < 1:
             raise ValueError("episodes_per_round, updates_per_round, batch_size and queries_per_round must be at least 1.")
+        if self.kl not in ONLINE_KL:
+            raise ValueError(f"kl must be one of {ONLINE_KL}; got {self.kl!r}.")
+        if self.replay_window < 0 or self.updates_per_step < 0 or self.lookahead < 0:
+            raise ValueError("replay_window, updates_per_step and lookahead must be >= 0.")
+        groups = twin_groups_per_round(self.episodes_per_round, self.max_episode_steps, self.segment)
+        if self.distinct_queries and self.pairing == "twins" and self.queries_per_round > groups:
+            raise ValueError(f"{self.queries_per_round} distinct twin queries per round, but a round of {self.episodes_per_round} episodes has "
+                             f"{groups} twin groups; collect more episodes per round or ask fewer queries.")
+
+    def updates_for(self, steps: int) -> int:
+        """Gradient steps after a round of ``steps`` environment steps."""
+        return int(round(self.updates_per_step * steps)) if self.updates_per_step > 0 else self.updates_per_round
+
+
+def online_kl_steps(actor: SquashedGaussianActor, obs: torch.Tensor, label_mean: torch.Tensor, label_std: torch.Tensor) -> torch.Tensor:
+    """``KL(mu_sigma(.|s_t) || pi_theta(.|s_t))`` per step, in closed form: both are squashed Gaussians, and ``tanh``
+    (a bijection) leaves the KL of their pre-tanh Gaussians unchanged; ``obs [B, H, d]``, ``label_* [B, H, A]`` -> ``[B, H]``."""
+    if torch.isnan(label_mean).any() or torch.isnan(label_std).any():
+        raise ValueError("the exact KL needs each segment's label as a distribution (label_mean, label_std); these segments carry only "
+                         "log-densities: use kl='one_sample'.")
+    mu, std = actor.distribution(obs)
+    return gaussian_kl(label_mean, label_std, mu, std)
 
 
 def online_pair_loss(method: str, actor: SquashedGaussianActor, segments: dict[str, torch.Tensor], config: OnlinePreferenceConfig) -> torch.Tensor:
     """The minibatch loss of ``method`` on labelled pairs: ``segments`` holds ``obs_a [B, H, d]``, ``act_a [B, H, A]``,
-    ``label_a [B, H]`` (the behaviour log-densities), the same for ``b``, and ``y [B]`` = ``P(a preferred)``. Returns ``[]``."""
+    ``label_a [B, H]`` (the behaviour log-densities), ``label_mean_a``, ``label_std_a [B, H, A]`` (the behaviour
+    policy's pre-tanh Gaussian), the same for ``b``, and ``y [B]`` = ``P(a preferred)``. Returns ``[]``."""
     logp_a = actor.log_prob(segments["obs_a"], segments["act_a"])
     logp_b = actor.log_prob(segments["obs_b"], segments["act_b"])
     if method == "ppl":
-        kl_a, kl_b = kl_one_sample(segments["label_a"], logp_a), kl_one_sample(segments["label_b"], logp_b)
+        if config.kl == "exact":
+            kl_a = online_kl_steps(actor, segments["obs_a"], segments["label_mean_a"], segments["label_std_a"])
+            kl_b = online_kl_steps(actor, segments["obs_b"], segments["label_mean_b"], segments["label_std_b"])
+        else:
+            kl_a, kl_b = kl_one_sample(segments["label_a"], logp_a), kl_one_sample(segments["label_b"], logp_b)
         loss = ppl_pair_loss(logp_a, logp_b, kl_a, kl_b, segments["y"], config.alpha, config.gamma, config.lookahead, config.contrastive_bias)
     elif method == "cpl":
         loss = biased_preference_loss(config.alpha * logp_a.sum(-1), config.alpha * logp_b.sum(-1), segments["y"], config.contrastive_bias)
@@ -133,19 +182,23 @@ def pair_batch(store: SegmentStore, a: np.ndarray, b: np.ndarray, y: np.ndarray)
     def side(index, name):
         return {f"obs_{name}": torch.from_numpy(np.stack([store.obs[i] for i in index])),
                 f"act_{name}": torch.from_numpy(np.stack([store.actions[i] for i in index])),
-                f"label_{name}": torch.from_numpy(np.stack([store.behaviour_log_prob[i] for i in index]).astype(np.float32))}
+                f"label_{name}": torch.from_numpy(np.stack([store.behaviour_log_prob[i] for i in index]).astype(np.float32)),
+                f"label_mean_{name}": torch.from_numpy(np.stack([store.label_mean[i] for i in index]).astype(np.float32)),
+                f"label_std_{name}": torch.from_numpy(np.stack([store.label_std[i] for i in index]).astype(np.float32))}
     return side(a, "a") | side(b, "b") | {"y": torch.as_tensor(np.asarray(y), dtype=torch.float32)}
 
 
 def train_on_pairs(method: str, actor: SquashedGaussianActor, optimizer: torch.optim.Optimizer, store: SegmentStore, pairs: np.ndarray,
                    y: np.ndarray, updates: int, config: OnlinePreferenceConfig, rng: np.random.Generator) -> list[float]:
     """``updates`` Adam steps of :func:`online_pair_loss` on minibatches (``config.batch_size``, drawn with replacement)
-    of the answered ``pairs [P, 2]`` (indices into ``store``) with targets ``y [P]``. Returns the losses."""
+    of the answered ``pairs [P, 2]`` (indices into ``store``, oldest first) with targets ``y [P]``, from the last
+    ``config.replay_window`` of them (all when 0). Returns the losses."""
     if len(pairs) != len(y) or len(pairs) == 0:
         raise ValueError(f"need one target per pair and at least one pair; got {len(pairs)} pairs and {len(y)} targets.")
+    first = replay_start(len(pairs), config.replay_window)
     losses = []
     for _ in range(updates):
-        pick = rng.integers(0, len(pairs), size=min(config.batch_size, len(pairs)))
+        pick = first + rng.integers(0, len(pairs) - first, size=min(config.batch_size, len(pairs) - first))
         loss = online_pair_loss(method, actor, pair_batch(store, pairs[pick, 0], pairs[pick, 1], y[pick]), config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -154,15 +207,25 @@ def train_on_pairs(method: str, actor: SquashedGaussianActor, optimizer: torch.o
     return losses
 
 
-def collect_episode(envs: GoalEnvironments, actor: SquashedGaussianActor, situation: int, seed: int, rng: np.random.Generator):
+def replay_start(pairs: int, window: int) -> int:
+    """Index of the oldest answered pair a minibatch may draw (``window`` 0: the first of all)."""
+    return max(0, pairs - window) if window > 0 else 0
+
+
+def collect_episode(envs: GoalEnvironments, actor: SquashedGaussianActor, situation: int, seed: int, rng: np.random.Generator,
+                    with_label: bool = False):
     """One sampled training episode from situation ``situation`` (its goal and reset seed; twins share one):
-    ``(obs [T, d], actions [T, A], rewards [T], log_prob [T], success)``."""
+    ``(obs [T, d], actions [T, A], rewards [T], log_prob [T], success)``, and with ``with_label`` the acting policy's
+    pre-tanh ``(mean [T, A], std [T, A])`` as well (the same draws: the label costs no randomness)."""
     kwargs = training_env_kwargs(envs.env_id, situation)
     obs = envs.reset(kwargs["goal"], kwargs.get("benchmark_seed", 0), seed=episode_seed(seed, "train", situation))
-    states, actions, rewards, log_probs, success = [], [], [], [], False
+    states, actions, rewards, log_probs, means, stds, success = [], [], [], [], [], [], False
     for _ in range(envs.max_episode_steps):
-        action, log_prob = actor.act(obs, rng)
+        step = actor.sample_bounded(obs, rng)
+        action, log_prob = step.executed, step.log_prob
         states.append(obs)
+        means.append(step.mean)
+        stds.append(step.std)
         next_obs, reward, terminated, truncated, info = envs.step(action)
         actions.append(action)
         rewards.append(float(reward))
@@ -171,7 +234,8 @@ def collect_episode(envs: GoalEnvironments, actor: SquashedGaussianActor, situat
         obs = np.asarray(next_obs, dtype=np.float64)
         if terminated or truncated:
             break
-    return np.asarray(states), np.asarray(actions), np.asarray(rewards), np.asarray(log_probs), success
+    episode = (np.asarray(states), np.asarray(actions), np.asarray(rewards), np.asarray(log_probs), success)
+    return episode + ((np.asarray(means), np.asarray(stds)) if with_label else ())
 
 
 def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceConfig, teacher: Teacher, seed: int, progress=None,
@@ -190,11 +254,14 @@ def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceCon
     evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
     curve.add(0, 0, evaluation, time.perf_counter() - started)
     steps, episode, feedback, updates, round_index, next_eval = 0, 0, 0, 0, 0, config.eval_every
+    asked: set = set()  # unordered pairs asked so far (distinct_queries)
     while steps < config.total_steps:
+        round_steps = 0
         for _ in range(config.episodes_per_round):
             situation = episode // 2 if config.pairing == "twins" else episode
-            obs, actions, rewards, log_prob, _ = collect_episode(envs, actor, situation, seed, rng)
-            store.add_episode(obs, actions, rewards, log_prob, round_index, episode)
+            obs, actions, rewards, log_prob, _, mean, std = collect_episode(envs, actor, situation, seed, rng, with_label=True)
+            store.add_episode(obs, actions, rewards, log_prob, round_index, episode, label_mean=mean, label_std=std)
+            round_steps += len(actions)
             steps += len(actions)
             episode += 1
             if progress is not None:
@@ -202,17 +269,21 @@ def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceCon
         if feedback < config.max_feedback:
             n = min(config.queries_per_round, config.max_feedback - feedback)
             if config.pairing == "twins":
-                query = twin_pairs(store, round_index, n, rng)
+                query = twin_pairs(store, round_index, n, rng, distinct=config.distinct_queries)
+            elif config.distinct_queries:
+                query = distinct_pairs(store.indices(config.query_from, round_index), n, rng, asked)
             else:
                 query = uniform_pairs(store.indices(config.query_from, round_index), n, rng)
+            asked.update((int(min(q)), int(max(q))) for q in query)
             rewards = np.stack([[store.true_rewards[i] for i in q] for q in query])
             y, answered = teacher.label(rewards, rng)
             pairs.extend(query[answered].tolist())
             labels.extend(y[answered].tolist())
             feedback += n
         if pairs:
-            train_on_pairs(method, actor, optimizer, store, np.asarray(pairs), np.asarray(labels), config.updates_per_round, config, rng)
-            updates += config.updates_per_round
+            n_updates = config.updates_for(round_steps)
+            train_on_pairs(method, actor, optimizer, store, np.asarray(pairs), np.asarray(labels), n_updates, config, rng)
+            updates += n_updates
         round_index += 1
         if steps >= next_eval or steps >= config.total_steps:
             evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
@@ -222,4 +293,4 @@ def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceCon
             if on_evaluation is not None:
                 on_evaluation(curve)
     return OnlineRun(method, env_id, seed, asdict(config), curve, feedback, round(time.perf_counter() - started, 1), updates,
-                     {"answered": len(labels), "segments": len(store)}, evaluation.successes, actor)
+                     {"answered": len(labels), "segments": len(store), "distinct_queries": len(asked)}, evaluation.successes, actor)

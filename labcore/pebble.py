@@ -191,6 +191,9 @@ class PebbleConfig:
     """Disagreement picks the most disputed ``queries_per_session`` of this many times as many candidates."""
     segment: int = 50
     """Steps per queried segment."""
+    query_pool_episodes: int = 0
+    """Queries are drawn from the last this many finished episodes, a FIFO (B-Pref's ``max_size``: 100); 0: from every
+    finished episode since step 0."""
     ensemble_size: int = 3
     """Reward networks."""
     reward_hidden: int = 256
@@ -219,6 +222,13 @@ class PebbleConfig:
             raise ValueError("total_steps must exceed seed_steps + unsup_steps.")
         if self.segment > self.max_episode_steps:
             raise ValueError(f"segments ({self.segment} steps) cannot be longer than episodes ({self.max_episode_steps}).")
+        if self.query_pool_episodes < 0:
+            raise ValueError(f"query_pool_episodes must be >= 0 (0: every episode); got {self.query_pool_episodes}.")
+
+
+def query_pool(episode_bounds: list[tuple[int, int]], episodes: int) -> list[tuple[int, int]]:
+    """The finished episodes queries are drawn from: the last ``episodes`` of them (a FIFO), or all when 0."""
+    return list(episode_bounds[-episodes:]) if episodes > 0 else list(episode_bounds)
 
 
 def _query_pairs(episode_bounds: list[tuple[int, int]], segment: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -255,7 +265,7 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
         nonlocal feedback, accuracy
         n = min(config.queries_per_session, config.max_feedback - feedback)
         many = n * (config.large_batch if (config.selection == "disagreement" and not first_session) else 1)
-        starts = _query_pairs(episode_bounds, config.segment, many, rng)
+        starts = _query_pairs(query_pool(episode_bounds, config.query_pool_episodes), config.segment, many, rng)
         window = starts[..., None] + np.arange(config.segment)  # [many, 2, H] buffer indices
         if many > n:
             score = disagreement(ensemble, buffer.obs[window[:, 0]], buffer.actions[window[:, 0]], buffer.obs[window[:, 1]], buffer.actions[window[:, 1]])

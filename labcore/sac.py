@@ -60,6 +60,9 @@ class SACConfig:
     """The actor's log-std is ``tanh``-squashed into this interval."""
     target_entropy: float | None = None
     """``H_target``; ``None`` means ``-|A|``."""
+    orthogonal_init: bool = False
+    """Initialise every linear layer's weights orthogonally and its biases at zero, as B-Pref's SAC does
+    (``utils.weight_init``); ``False`` keeps PyTorch's default initialisation."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or not self.hidden or min(self.hidden) < 1:
@@ -236,6 +239,14 @@ class ReplayBuffer:
             self.reward[start:stop] = np.asarray(reward_fn(self.obs[start:stop], self.actions[start:stop]), np.float32)
 
 
+def orthogonal_init(module: nn.Module) -> None:
+    """Orthogonal weights and zero biases for a linear layer (B-Pref's ``weight_init``); other modules are left alone."""
+    if isinstance(module, nn.Linear):
+        nn.init.orthogonal_(module.weight.data)
+        if module.bias is not None:
+            module.bias.data.fill_(0.0)
+
+
 class SACAgent:
     """The actor, the twin critics and their targets, ``log alpha``, their optimisers, and one torch generator."""
 
@@ -245,6 +256,8 @@ class SACAgent:
         torch.manual_seed(seed)  # the networks' initial weights; the sampling noise has its own generator below
         self.generator = torch.Generator().manual_seed(seed)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, config.hidden, config.log_std_bounds)
+        if config.orthogonal_init:
+            self.actor.apply(orthogonal_init)
         self.target_entropy = -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
         self.log_alpha = torch.tensor(math.log(config.init_temperature), requires_grad=True)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
@@ -254,6 +267,8 @@ class SACAgent:
     def reset_critic(self) -> None:
         """Fresh critics and targets (PEBBLE resets them when it switches from exploration to the learned reward)."""
         self.critic = TwinCritic(self.obs_dim, self.act_dim, self.config.hidden)
+        if self.config.orthogonal_init:
+            self.critic.apply(orthogonal_init)
         self.critic_target = TwinCritic(self.obs_dim, self.act_dim, self.config.hidden)
         self.critic_target.load_state_dict(self.critic.state_dict())
         for p in self.critic_target.parameters():

@@ -255,11 +255,11 @@ class PanelOnlineRun:
         from labcore.online_ppl import train_on_pairs
 
         keep, y = labels_of(record)
-        round_store, index = segments_of_pairs(self._episodes, self._round_pairs)
+        round_store, index = segments_of_pairs(self._episodes, self._round_pairs, squashed_gaussian_labels=True)  # the actor's own episodes
         offset = len(self.store)
         for i in range(len(round_store)):
             self.store.add_segment(round_store.obs[i], round_store.actions[i], round_store.true_rewards[i], round_store.behaviour_log_prob[i],
-                                   self.round)
+                                   self.round, label_mean=round_store.label_mean[i], label_std=round_store.label_std[i])
         self.pairs.extend((index[keep] + offset).tolist())
         self.targets.extend(y.tolist())
         if self.pairs:

@@ -9,8 +9,8 @@ import torch
 
 from labcore import sac
 from labcore.labels import Teacher
-from labcore.online import SegmentStore, twin_pairs, uniform_pairs
-from labcore.online_ppl import OnlinePreferenceConfig, online_pair_loss, run_online_preferences
+from labcore.online import SegmentStore, distinct_pairs, twin_groups_per_round, twin_pairs, uniform_pairs
+from labcore.online_ppl import OnlinePreferenceConfig, online_kl_steps, online_pair_loss, replay_start, run_online_preferences, train_on_pairs
 from labcore.pebble import (PebbleConfig, PreferenceData, RewardEnsemble, RunningStd, disagreement, fit_reward_ensemble,
                             knn_state_entropy, run_pebble)
 
@@ -198,6 +198,144 @@ def test_online_ppl_and_cpl_losses_hand_values():
     assert online_pair_loss("cpl", actor, batch, cfg).item() == pytest.approx(math.log1p(math.exp(-(c_a - 0.5 * c_b))), rel=1e-5)
     with pytest.raises(ValueError, match="online method"):
         online_pair_loss("dpo", actor, batch, cfg)
+
+
+def test_online_ppls_exact_kl_is_the_squashed_gaussians_kl_by_monte_carlo():
+    torch.manual_seed(0)
+    actor = sac.SquashedGaussianActor(3, 2, (8,), (-5.0, 2.0))
+    obs = torch.randn(1, 1, 3)
+    label_mean, label_std = torch.tensor([[[0.4, -0.8]]]), torch.tensor([[[0.3, 0.6]]])
+    with torch.no_grad():
+        exact = online_kl_steps(actor, obs, label_mean, label_std).item()
+        mu, std = actor.distribution(obs[0])
+        # KL(mu || pi) = E_{a ~ mu}[log mu(a) - log pi(a)] over squashed samples a = tanh(u), u ~ N(label)
+        u = label_mean[0] + label_std[0] * torch.randn(200_000, 2, dtype=torch.float64).float()
+        log_mu = sac.squashed_log_prob(u, label_mean[0], label_std[0])
+        log_pi = sac.squashed_log_prob(u, mu, std)
+        mc = (log_mu - log_pi).double()
+    assert abs(exact - mc.mean().item()) < 4 * mc.std().item() / math.sqrt(len(mc)) + 1e-4
+
+
+def _pair_batch_with_label(label_mean_a):
+    return {"obs_a": torch.tensor([[[0.1], [0.2], [0.3]]]), "act_a": torch.tensor([[[0.3], [-0.2], [0.1]]]), "label_a": torch.tensor([[-0.5, -0.7, -0.6]]),
+            "label_mean_a": label_mean_a, "label_std_a": torch.full((1, 3, 1), 0.4),
+            "obs_b": torch.tensor([[[0.4], [-0.3], [0.0]]]), "act_b": torch.tensor([[[0.0], [0.6], [-0.5]]]), "label_b": torch.tensor([[-0.2, -0.9, -0.4]]),
+            "label_mean_b": torch.tensor([[[0.0], [0.5], [-0.4]]]), "label_std_b": torch.full((1, 3, 1), 0.4), "y": torch.tensor([1.0])}
+
+
+def test_changing_only_the_label_changes_online_ppls_gradient_with_the_exact_kl_and_never_with_the_one_sample():
+    def gradient(kl, label_mean_a):
+        torch.manual_seed(0)
+        actor = sac.SquashedGaussianActor(1, 1, (8,), (-5.0, 2.0))
+        cfg = OnlinePreferenceConfig(segment=3, max_episode_steps=3, lookahead=2, kl=kl)
+        actor.zero_grad()
+        online_pair_loss("ppl", actor, _pair_batch_with_label(label_mean_a), cfg).backward()
+        return torch.cat([q.grad.flatten() for q in actor.parameters()])
+
+    label, other = torch.tensor([[[0.2], [0.1], [-0.3]]]), torch.tensor([[[-0.6], [0.9], [0.4]]])
+    exact, exact_other = gradient("exact", label), gradient("exact", other)
+    assert torch.linalg.norm(exact - exact_other) > 1e-3 * torch.linalg.norm(exact), "the label's mean moves the gradient"
+    # the one-sample estimate reads only the recorded action's log-density: the label's mean never reaches it
+    assert torch.equal(gradient("one_sample", label), gradient("one_sample", other))
+    with pytest.raises(ValueError, match="label as a distribution"):
+        gradient("exact", torch.full((1, 3, 1), float("nan")))
+    with pytest.raises(ValueError, match="kl must be one of"):
+        OnlinePreferenceConfig(kl="mc")
+
+
+def test_distinct_queries_never_ask_a_pair_twice():
+    store = SegmentStore(length=2)
+    for episode in range(4):  # twins (0, 1) and (2, 3), three slots each: six twin groups
+        store.add_episode(np.zeros((6, 1)), np.zeros((6, 1)), np.zeros(6), np.zeros(6), round_index=0, episode_index=episode)
+    pairs = twin_pairs(store, 0, 6, np.random.default_rng(0), distinct=True)
+    assert len({tuple(sorted(p)) for p in pairs.tolist()}) == 6
+    with pytest.raises(ValueError, match="6 twin groups"):
+        twin_pairs(store, 0, 7, np.random.default_rng(0), distinct=True)
+    assert twin_groups_per_round(episodes_per_round=4, max_episode_steps=6, segment=2) == 6
+    with pytest.raises(ValueError, match="twin groups"):
+        OnlinePreferenceConfig(episodes_per_round=10, max_episode_steps=150, segment=50, queries_per_round=16, distinct_queries=True)
+    asked: set = set()
+    first = distinct_pairs(np.arange(5), 6, np.random.default_rng(1), asked)
+    second = distinct_pairs(np.arange(5), 4, np.random.default_rng(2), asked)
+    every = {tuple(sorted(p)) for p in np.concatenate([first, second]).tolist()}
+    assert len(every) == 10 and (first[:, 0] != first[:, 1]).all(), "all ten pairs of five segments, each once"
+    with pytest.raises(ValueError, match="0 pairs not yet asked"):
+        distinct_pairs(np.arange(5), 1, np.random.default_rng(3), asked)
+
+
+def test_the_replay_window_trains_on_the_latest_answered_pairs_only():
+    assert replay_start(10, 3) == 7 and replay_start(10, 0) == 0 and replay_start(2, 5) == 0
+    store = SegmentStore(length=2)
+    bad = np.full((2, 1), np.nan)  # a pair drawn from these segments makes the loss NaN
+    for obs in (bad, bad, np.zeros((2, 1)), np.ones((2, 1))):
+        store.add_segment(obs, np.zeros((2, 1)), np.zeros(2), np.zeros(2), label_mean=np.zeros((2, 1)), label_std=np.ones((2, 1)))
+    torch.manual_seed(0)
+    actor = sac.SquashedGaussianActor(1, 1, (8,), (-5.0, 2.0))
+    pairs, y = np.array([[0, 1], [2, 3]]), np.array([1.0, 0.0])
+    cfg = OnlinePreferenceConfig(segment=2, max_episode_steps=2, batch_size=4, replay_window=1, kl="exact")
+    losses = train_on_pairs("ppl", actor, torch.optim.Adam(actor.parameters()), store, pairs, y, 20, cfg, np.random.default_rng(0))
+    assert np.isfinite(losses).all()
+    everything = OnlinePreferenceConfig(segment=2, max_episode_steps=2, batch_size=4, kl="exact")
+    assert np.isnan(train_on_pairs("ppl", actor, torch.optim.Adam(actor.parameters()), store, pairs, y, 20, everything, np.random.default_rng(0))).any()
+
+
+def test_an_online_run_with_the_new_choices_counts_distinct_queries_and_updates_per_step():
+    cfg = OnlinePreferenceConfig(total_steps=160, max_episode_steps=40, episodes_per_round=2, segment=10, max_feedback=8, queries_per_round=4,
+                                 updates_per_step=0.05, batch_size=8, hidden=(16,), eval_every=160, eval_episodes=1, kl="exact",
+                                 distinct_queries=True, replay_window=6, lookahead=10)
+    run = run_online_preferences("ppl", "dmc/point_mass-easy", cfg, Teacher(), seed=5)
+    assert run.queries == 8 and run.notes["distinct_queries"] == 8  # two rounds of 2 x 40 steps, 4 distinct twin queries each
+    assert run.updates == 2 * 4, "0.05 updates per step of a round's 80 steps"
+
+
+def test_pebbles_query_pool_is_a_fifo_of_the_last_finished_episodes():
+    from labcore.pebble import _query_pairs, query_pool
+
+    bounds = [(0, 10), (10, 20), (20, 30), (30, 40), (40, 50)]
+    assert query_pool(bounds, 2) == [(30, 40), (40, 50)] and query_pool(bounds, 0) == bounds and query_pool(bounds, 9) == bounds
+    starts = _query_pairs(query_pool(bounds, 2), 4, 500, np.random.default_rng(0))
+    assert starts.min() >= 30 and starts.max() <= 46 and {int(s) // 10 for s in starts.ravel()} == {3, 4}
+    with pytest.raises(ValueError, match="query_pool_episodes"):
+        PebbleConfig(query_pool_episodes=-1)
+
+
+class _CountingAdam(torch.optim.Adam):
+    steps = 0
+
+    def step(self, closure=None):
+        type(self).steps += 1
+        return super().step(closure)
+
+
+@pytest.mark.parametrize("separable", [True, False])
+def test_the_reward_fit_stops_above_97_percent_or_after_its_passes(separable):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(64, 2, 5, 2))
+    y = (obs[:, 0, :, 0].sum(-1) > obs[:, 1, :, 0].sum(-1)).astype(float)
+    if not separable:  # every query asked twice with opposite answers: no reward gets more than half of them right
+        obs, y = np.concatenate([obs, obs]), np.concatenate([y, 1 - y])
+    data = PreferenceData()
+    data.extend(obs[:, 0], np.zeros((len(y), 5, 1)), obs[:, 1], np.zeros((len(y), 5, 1)), y)
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble(2, 1, members=2, hidden=32)
+    _CountingAdam.steps = 0
+    passes = 200 if separable else 10
+    accuracy = fit_reward_ensemble(ensemble, _CountingAdam(ensemble.parameters(), lr=3e-3), data, epochs=passes, batch_size=16, rng=rng)
+    per_pass = -(-len(y) // 16)  # one step per minibatch of a pass
+    if separable:
+        assert accuracy > 0.97 and _CountingAdam.steps % per_pass == 0 and _CountingAdam.steps < passes * per_pass, "stopped early"
+    else:
+        assert accuracy <= 0.97 and _CountingAdam.steps == passes * per_pass, "all its passes"
+
+
+def test_sac_can_start_from_b_prefs_orthogonal_initialisation():
+    agent = sac.SACAgent(6, 2, sac.SACConfig(hidden=(32, 32), orthogonal_init=True), seed=0)
+    first = agent.actor.trunk[0]
+    # 32 rows in 6 dimensions: the columns are orthonormal
+    assert torch.allclose(first.weight.T @ first.weight, torch.eye(6), atol=1e-5) and torch.all(first.bias == 0)
+    assert all(torch.all(m.bias == 0) for m in agent.critic.modules() if isinstance(m, torch.nn.Linear))
+    plain = sac.SACAgent(6, 2, sac.SACConfig(hidden=(32, 32)), seed=0)
+    assert not torch.all(plain.actor.trunk[0].bias == 0)
 
 
 TINY_PEBBLE = PebbleConfig(total_steps=260, max_episode_steps=40, seed_steps=60, unsup_steps=60, interact_every=60, max_feedback=30,
