@@ -233,9 +233,23 @@ def run_study(profile: str, workers: int | None = None, teacher: Teacher = Teach
 
 # The study as sweep cells: ``python -m labcore sweep online --profile paper --out DIR``.
 
+LATER_FIELDS = {"online": {"kl": "one_sample", "replay_window": 0, "distinct_queries": False, "updates_per_step": 0.0},
+                "pebble": {"query_pool_episodes": 0}, "sac": {"orthogonal_init": False}}
+"""Config fields added after cells were committed: left out of a cell's config while at these defaults (which behave as
+the code did before them), so those cells keep their hashes."""
+
+
+def _without_later_defaults(config: dict, later: dict) -> dict:
+    return {k: v for k, v in config.items() if not (k in later and v == later[k])}
+
+
 def _config_record(job: OnlineJob) -> dict:
-    return {"method": job.method, "env_id": job.env_id, "seed": job.seed, "config": dataclasses.asdict(job.config),
-            "teacher": dataclasses.asdict(job.teacher)}
+    config = dataclasses.asdict(job.config)
+    if job.method == "pebble":
+        config = dict(_without_later_defaults(config, LATER_FIELDS["pebble"]), sac=_without_later_defaults(config["sac"], LATER_FIELDS["sac"]))
+    else:
+        config = _without_later_defaults(config, LATER_FIELDS["online"])
+    return {"method": job.method, "env_id": job.env_id, "seed": job.seed, "config": config, "teacher": dataclasses.asdict(job.teacher)}
 
 
 def _job_from_record(record: dict) -> OnlineJob:

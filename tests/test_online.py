@@ -505,3 +505,17 @@ def test_the_online_sweep_command_runs_a_part_and_merges_it_marked_incomplete(tm
     everything = ["sweep", "online", "--profile", "smoke", "--out", str(tmp_path / "run")]
     assert main(everything + ["--merged", str(tmp_path / "online.json"), "--partial"]) == 0   # merges, starts nothing
     assert "0 to run" in capsys.readouterr().out and len(list((tmp_path / "run" / "cells").iterdir())) == 1
+
+
+def test_every_committed_online_cell_is_current_after_config_fields_were_added():
+    from pathlib import Path
+
+    from labcore.online_study import cells
+    from labcore.paths import RESULTS_DIR
+    from labcore.sweep import Sweep
+
+    grid = cells("paper")
+    sweep = Sweep(grid, RESULTS_DIR / "online_study")
+    committed = {p.name for p in Path(RESULTS_DIR / "online_study" / "cells").glob("*.json")}
+    current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
+    assert committed and current == committed, f"stale: {sorted(committed - current)}"
