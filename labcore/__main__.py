@@ -150,13 +150,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             return 1
         result = sweep_check.merge(records)
         print(f"check study: total {result['total']:.6f} over {len(result['draws'])} draws")
-    elif args.study == "ppl-study":
+    elif args.study in ("ppl-study", "ppl-lift"):
         from labcore.policy_label_study import run_study
 
+        scale = None
+        if args.study == "ppl-lift":
+            from labcore.lift import LABEL_STUDY_SCALES
+
+            scale = LABEL_STUDY_SCALES[profile]
         result = run_study(profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, cell_dir=Path(args.out),
                            max_cells=args.max_cells, methods=args.methods, training_seeds=args.training_seeds, datasets=args.datasets,
-                           storage=args.storage,
-                           ray_address=args.ray, retries=retries)
+                           storage=args.storage, ray_address=args.ray, retries=retries, scale=scale, experiment=args.study)
         print(f"{result['cells_done']} of {result['cells_planned']} cells done"
               + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
                  + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
@@ -207,7 +211,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"{env_id}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in record["methods"].items()))
         result = merged[env_ids[0]] if len(env_ids) == 1 else {"experiment": args.study, "tasks": merged}
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, metaworld-dpo, robosuite-dpo, online.")
+        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, ppl-lift, metaworld-dpo, robosuite-dpo, online.")
     if args.merged:
         result["command"] = recorded_command()
         write_json_atomic(args.merged, result)
@@ -319,24 +323,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run a study's grid of cells here or on a Ray cluster, skipping the cells already done")
-    p.add_argument("study", choices=["ppl-study", "metaworld-dpo", "robosuite-dpo", "online", "check"],
-                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); metaworld-dpo / robosuite-dpo: the DPO "
+    p.add_argument("study", choices=["ppl-study", "ppl-lift", "metaworld-dpo", "robosuite-dpo", "online", "check"],
+                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); ppl-lift: the same study on Robosuite Lift "
+                        "(notebook 05; assets/results/ppl_lift is the committed folder); metaworld-dpo / robosuite-dpo: the DPO "
                         "pipeline of notebooks 03 / 05 (a reference cell, then one cell per method); online: PEBBLE vs online PPL / CPL "
                         "(notebook 07; one cell per task, method and seed); check: a seconds-long study to try a cluster")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
-    p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one)")
+    p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one, ppl-lift: assets/results/ppl_lift)")
     p.add_argument("--storage", default=None,
                    help="folder for artefacts (datasets, checkpoints); on a multi-machine cluster one every node can read and write")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="'auto' or HOST:PORT of a running Ray cluster (default: run here)")
     p.add_argument("--retries", type=int, default=1, help="attempts after a cell raises or its worker dies")
     p.add_argument("--workers", type=int, default=None, help="rollout processes inside a cell (default: all cores here, 1 on Ray)")
     p.add_argument("--merged", default=None, help="also write the merged study record to this file")
-    p.add_argument("--task", nargs="+", default=None, help="ppl-study, online: only these tasks now; metaworld-dpo: the task(s)")
-    p.add_argument("--max-cells", type=int, default=None, help="ppl-study: run at most this many missing cells now")
-    p.add_argument("--methods", nargs="+", default=None, help="ppl-study, online: run only these methods' cells now")
-    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study, online: run only these seeds' cells now")
+    p.add_argument("--task", nargs="+", default=None, help="ppl-study, ppl-lift, online: only these tasks now; metaworld-dpo: the task(s)")
+    p.add_argument("--max-cells", type=int, default=None, help="ppl-study, ppl-lift: run at most this many missing cells now")
+    p.add_argument("--methods", nargs="+", default=None, help="ppl-study, ppl-lift, online: run only these methods' cells now")
+    p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study, ppl-lift, online: run only these seeds' cells now")
     p.add_argument("--datasets", nargs="+", default=None, choices=["homogeneous", "heterogeneous"],
-                   help="ppl-study: run only these datasets' cells now")
+                   help="ppl-study, ppl-lift: run only these datasets' cells now")
     p.add_argument("--partial", action="store_true",
                    help="online: write --merged from the cells done so far, marked incomplete with the missing cells listed; "
                         "runs no cell unless --task / --methods / --training-seeds select some")

@@ -7,11 +7,13 @@ so it could not show a collapse. Here the reference is competent: BC from
 demonstrations of the scripted controller (:class:`labcore.policies.LiftScripted`,
 noise 0.1), then exactly the Meta-World pipeline of :mod:`labcore.reproduce`
 (pairs by the course report's rule from the reference's rollouts; DPO, DPOP in both placements,
-RLHF with RWR and with PPO on the learned reward), and the policy-label study
-of :mod:`labcore.ppl_study` (CPL, CPL+BC, PPL, PPL+BC, PPL-deterministic, DPO
+RLHF with RWR and with PPO on the learned reward), and the earlier return-label
+study of :mod:`labcore.ppl_study` (CPL, CPL+BC, PPL, PPL+BC, PPL-deterministic, DPO
 and BC on homogeneous and heterogeneous data; the noise levels for 50% and
-20% scripted success are in ``assets/results/noise_calibration_Lift.json``).
-No code is forked: this module only sets sizes.
+20% scripted success are in ``assets/results/noise_calibration_Lift.json``),
+which notebook 05 still reads. Notebook 04's study on Lift, with regret labels
+from exact state restores and the label-carrying KL, is :data:`LABEL_STUDY_SCALES`
+(``python -m labcore sweep ppl-lift``). No code is forked: this module only sets sizes.
 
 Episodes last 100 control steps (5 s at 20 Hz; the noise-free controller lifts
 the cube within about 40). Lift has one task, so evaluation "goals" are just
@@ -26,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore.policies import scripted_policy
+from labcore import policy_label_study as label_study
+from labcore.paths import RESULTS_DIR
+from labcore.policies import LIFT_TASK, scripted_policy
 from labcore.ppl_study import STUDY_METHODS, StudyScale, run_ppl_study
 from labcore.profiles import PROFILES
 from labcore.reproduce import ReproduceScale, reproduce_dpo
@@ -35,6 +39,12 @@ from labcore.rollouts import PolicySpec, evaluate
 LIFT_ID = "robosuite/Lift"
 LIFT_STEPS = 100
 """Control steps per episode (5 s at 20 Hz)."""
+
+LIFT_SEGMENT = 32
+"""Steps per segment of the Lift study: the noise-free controller lifts the cube within about 40 of the 100 steps, so
+Meta-World's 64 would leave three segment starts per episode, most of each segment after the lift or before the reach."""
+LIFT_STRIDE = 8
+"""Grid of the Lift study's segment starts (0, 8, ..., 64)."""
 
 LIFT_LOG_STD = -1.6
 """The BC policy's fixed log std on Lift (std 0.20), which sets how often the reference's stochastic rollouts fail, and so
@@ -75,6 +85,25 @@ STUDY_SCALES = {
                         methods=STUDY_METHODS[:7], max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
 }
 """CPL/PPL study sizes on Lift (segments of 64 of the 100 steps; label-free BC start trained for 100 epochs)."""
+
+
+LABEL_STUDY_SCALES = {
+    "smoke": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=4, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
+                                    eval_seeds=1, eval_goals=3, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=(),
+                                    segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE, max_episode_steps=LIFT_STEPS),
+    "lab": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=100, segments_per_episode=6, bc_epochs=30, steps=500, eval_every=250,
+                                  curve_goals=10, eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_offset_only", "ppl_deterministic"),
+                                  contrast_tasks=(), segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE, max_episode_steps=LIFT_STEPS),
+    "paper": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=400, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500,
+                                    curve_goals=25, eval_seeds=2, seeds=5, contrast_tasks=(), segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE,
+                                    max_episode_steps=LIFT_STEPS),
+}
+"""Notebook 04's study (:mod:`labcore.policy_label_study`: regret labels from the scripted controller's value by exact
+state restore, the bounded behaviour policies of ``BEHAVIOUR_FAMILIES["Lift"]``, the same trainer, methods and
+ablations) at Lift's sizes: segments of ``LIFT_SEGMENT`` steps on a ``LIFT_STRIDE``-step grid of the 100-step episodes,
+five training seeds in the paper profile. Its cells are ``ppl-lift`` in the sweep runner, under :data:`LABEL_CELL_DIR`."""
+LABEL_CELL_DIR = RESULTS_DIR / "ppl_lift"
+"""Where the Lift study's cell files live (``<profile>/`` below it), beside notebook 04's ``ppl_study``."""
 
 
 def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True,

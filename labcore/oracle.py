@@ -20,7 +20,8 @@ optimal one. Rolling out to the episode's end (not a fixed horizon) makes the
 sum telescope: the score of a segment equals the expert's return from ``s_0``
 with the segment's actions swapped in for the expert's, minus the expert's own.
 
-Saving and restoring the simulator exactly is :class:`labcore.sim_state.SimulatorSnapshot`'s job.
+Saving and restoring the simulator exactly is :mod:`labcore.sim_state`'s job (:func:`~labcore.sim_state.capture_state`:
+Meta-World's snapshot, or Robosuite's, which includes its controllers' and gripper's state).
 """
 
 from __future__ import annotations
@@ -28,9 +29,9 @@ from __future__ import annotations
 import numpy as np
 
 from labcore.rollouts import Episode
-from labcore.sim_state import SimulatorSnapshot
+from labcore.sim_state import SimulatorSnapshot, capture_state
 
-__all__ = ["SimulatorSnapshot", "discounted_sum", "expert_rollout", "oracle_values", "regret_score", "restore_check"]
+__all__ = ["SimulatorSnapshot", "capture_state", "discounted_sum", "expert_rollout", "oracle_values", "regret_score", "restore_check"]
 
 def expert_rollout(env, obs: np.ndarray, expert, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Play the noise-free ``expert`` (clipped to the action box) for ``steps`` steps from the current state.
@@ -75,7 +76,7 @@ def oracle_values(episode: Episode, steps: np.ndarray, gamma: float, env=None, e
     values: dict[int, float] = {T: 0.0}
     for t in replay_states(episode, env):
         if t in wanted and t < T:
-            snapshot = SimulatorSnapshot.capture(env)
+            snapshot = capture_state(env)
             rewards, _ = expert_rollout(env, episode.observations[t], expert, T - t)
             values[t] = discounted_sum(rewards, gamma)
             snapshot.restore(env)
@@ -113,7 +114,7 @@ def restore_check(env_id: str, at_steps: tuple[int, ...] = (10, 40, 90), continu
     worst = 0.0
     for t in range(max(at_steps) + 1):
         if t in at_steps:
-            snapshot = SimulatorSnapshot.capture(env)
+            snapshot = capture_state(env)
             first = expert_rollout(env, obs, expert, continuation)
             snapshot.restore(env)
             again = expert_rollout(env, obs, expert, continuation)

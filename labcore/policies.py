@@ -180,7 +180,8 @@ class NoisyScriptedPolicy:
 
 
 class UniformMixtureScriptedPolicy:
-    """The PPL study's behaviour policy: Meta-World's scripted expert, bounded, with an exact density.
+    """The PPL study's behaviour policy: a scripted expert (Meta-World's for ``task``, or :class:`LiftScripted` for
+    ``task="Lift"``), bounded, with an exact density.
 
     At each step, with probability ``1 - epsilon`` the squashed Gaussian
     ``tanh(u)``, ``u ~ N(atanh(clip(mu_E(s), +-SQUASH_LIMIT)), std^2)`` around
@@ -213,12 +214,16 @@ class UniformMixtureScriptedPolicy:
             raise ValueError(f"noise_std must be a finite number > 0; got {noise_std}.")
         if distractor not in self.DISTRACTORS:
             raise ValueError(f"distractor must be one of {self.DISTRACTORS}; got {distractor!r}.")
-        from metaworld.policies import ENV_POLICY_MAP
+        if task == LIFT_TASK:
+            self._expert, self._locations = LiftScripted(0.0), LIFT_LOCATIONS
+        else:
+            from metaworld.policies import ENV_POLICY_MAP
 
-        if task not in ENV_POLICY_MAP:
-            raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)}.")
-        self._expert = ENV_POLICY_MAP[task]()
-        _quiet_scripted_gains()
+            if task not in ENV_POLICY_MAP:
+                raise ValueError(f"Meta-World has no scripted policy for {task!r}; tasks with one: {sorted(ENV_POLICY_MAP)} (and {LIFT_TASK!r}, "
+                                 "robosuite's).")
+            self._expert, self._locations = ENV_POLICY_MAP[task](), METAWORLD_LOCATIONS
+            _quiet_scripted_gains()
         self.epsilon, self.noise_std, self.distractor = float(epsilon), float(noise_std), distractor
         self.mislocation = mislocation_for(task)
         tag = "" if distractor == "uniform" else f"/{distractor}"
@@ -231,7 +236,7 @@ class UniformMixtureScriptedPolicy:
         if self.distractor == "mislocate":
             if obs is None:
                 raise ValueError("the 'mislocate' distractor needs the observation to give a density.")
-            return self.pre_tanh_mean(mislocated(obs, self.mislocation))
+            return self.pre_tanh_mean(mislocated(obs, self.mislocation, self._locations))
         return _reversed_motion(pre_mean)
 
     def log_density(self, action: np.ndarray, mean: np.ndarray, obs: np.ndarray | None = None) -> float:
@@ -282,11 +287,20 @@ def mislocation_for(task: str) -> tuple[float, float, float]:
     return MISLOCATION_BY_TASK.get(task, MISLOCATION)
 
 
-def mislocated(obs: np.ndarray, error=MISLOCATION) -> np.ndarray:
-    """A copy of a Meta-World observation with the first object (``obs[4:7]``) and the goal (``obs[-3:]``) moved by ``error``."""
+LIFT_TASK = "Lift"
+"""Robosuite's Lift as a task name of the behaviour policies and studies (its environment is ``robosuite/Lift``)."""
+METAWORLD_LOCATIONS = (slice(4, 7), slice(-3, None))
+"""Where a Meta-World observation holds the first object's and the goal's positions."""
+LIFT_LOCATIONS = (slice(32, 35),)
+"""Where a Lift observation holds the cube's position (``labcore.envs.ROBOSUITE_OBS_KEYS``; the expert reads no other)."""
+
+
+def mislocated(obs: np.ndarray, error=MISLOCATION, locations=METAWORLD_LOCATIONS) -> np.ndarray:
+    """A copy of an observation with the positions at ``locations`` (a Meta-World observation's first object ``obs[4:7]``
+    and goal ``obs[-3:]`` by default; Lift's cube with :data:`LIFT_LOCATIONS`) moved by ``error``."""
     out = np.array(obs, dtype=np.float64, copy=True)
-    out[4:7] += error
-    out[-3:] += error
+    for where in locations:
+        out[where] += error
     return out
 
 
@@ -410,6 +424,10 @@ class LiftScripted:
         mean[6] = gripper
         return mean, np.full(7, self.noise_std)
 
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        """The noise-free action (the interface of Meta-World's scripted policies, so a mixture can wrap this expert)."""
+        return self.action_distribution(obs)[0]
+
 
 def mixture_policy_of(policy_id: str) -> UniformMixtureScriptedPolicy:
     """The mixture policy that recorded an episode, from its ``policy_id`` (``mixture/<task>/eps=E/std=S[/distractor]``)."""
@@ -423,9 +441,11 @@ def mixture_policy_of(policy_id: str) -> UniformMixtureScriptedPolicy:
 
 
 def mixture_policy(env_id: str, epsilon: float, noise_std: float = 0.1, distractor: str = "uniform") -> UniformMixtureScriptedPolicy:
-    """The bounded behaviour policy of the PPL study for a Meta-World ``env_id``."""
+    """The bounded behaviour policy of the PPL study for a Meta-World ``env_id`` or ``robosuite/Lift``."""
+    if env_id == f"robosuite/{LIFT_TASK}":
+        return UniformMixtureScriptedPolicy(LIFT_TASK, epsilon, noise_std, distractor)
     if not env_id.startswith("metaworld/"):
-        raise ValueError(f"the mixture behaviour policy wraps Meta-World's scripted experts; got {env_id!r}.")
+        raise ValueError(f"the mixture behaviour policy wraps Meta-World's scripted experts and robosuite/Lift's; got {env_id!r}.")
     return UniformMixtureScriptedPolicy(env_id[len("metaworld/"):], epsilon, noise_std, distractor)
 
 

@@ -57,7 +57,7 @@ from labcore.calibration import MIXTURE_STD, behaviour_spec
 from labcore.models import save_policy
 from labcore.oracle import restore_check
 from labcore.paths import RESULTS_DIR, runs_dir
-from labcore.policies import mislocation_for
+from labcore.policies import LIFT_TASK, mislocation_for
 from labcore.profiles import PROFILES
 from labcore.rollouts import PolicySpec, collection_jobs, difference_interval, evaluate, run_jobs, wilson_interval  # noqa: F401 - difference_interval: notebook 04 reads it from here
 from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
@@ -85,12 +85,15 @@ RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
 BEHAVIOUR_FAMILIES: dict[str, str] = {
     "bin-picking-v3": "mixture", "door-open-v3": "mixture",
     "button-press-v3": "mislocate", "drawer-open-v3": "mislocate", "plate-slide-v3": "mislocate", "sweep-into-v3": "mislocate",
+    LIFT_TASK: "mislocate",
 }
 """Behaviour family of each task (see :mod:`labcore.calibration`). With uniform random mistakes BC recovered the expert
 on button pressing, drawer opening and plate sliding (100% on the homogeneous data), and on sweeping CPL and PPL fell
 below their BC start (the cells kept in ``assets/results/ppl_study/paper-uniform-mixture/``); those four get biased
 mistakes. Door opening's clone stays near the ceiling under every family measured
-(``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data."""
+(``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data.
+Lift gets biased mistakes too: on 400 episodes of uniform mistakes at its 50% level (data 56% successful) label-free
+BC succeeded on 84% and 88% of 50 episodes (two training seeds), at the study's ceiling of ``BC_CEILING``."""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""
@@ -101,7 +104,7 @@ class StudyScale:
     """Sizes of one profile of the study."""
 
     tasks: tuple[str, ...]
-    """Meta-World tasks (each needs a committed mixture calibration)."""
+    """Meta-World tasks, or Robosuite's ``"Lift"`` (each needs a committed calibration of its behaviour family)."""
     episodes: int
     """Episodes per dataset."""
     segments_per_episode: int
@@ -138,6 +141,9 @@ class StudyScale:
     """Tasks whose claims carry the study (more training seeds there)."""
     headline_seeds: int = 0
     """Training seeds on the headline tasks (at least ``seeds``; 0: ``seeds`` everywhere)."""
+    eval_goals: int = 50
+    """Goals (Lift: episode seeds) per evaluation seed behind the final number; a protocol records it only where it is
+    not the 50 every Meta-World cell was evaluated on, so their hashes stay as they were."""
 
     def seeds_for(self, task: str) -> int:
         """Training seeds of ``task``: ``headline_seeds`` on a headline task, else ``seeds``."""
@@ -154,6 +160,11 @@ SCALES = {
 }
 
 
+def env_id_of(task: str) -> str:
+    """The environment of a study task: ``robosuite/Lift`` for :data:`labcore.policies.LIFT_TASK`, Meta-World's otherwise."""
+    return f"robosuite/{task}" if task == LIFT_TASK else f"metaworld/{task}"
+
+
 def behaviour_family(task: str) -> str:
     """The behaviour family of ``task`` (``BEHAVIOUR_FAMILIES``)."""
     if task not in BEHAVIOUR_FAMILIES:
@@ -168,10 +179,10 @@ def behaviour_levels(task: str) -> dict[str, float]:
     if not path.is_file():
         raise FileNotFoundError(
             f"no {family} calibration for {task} at {path.relative_to(RESULTS_DIR.parent.parent)}; make it with "
-            f"`python -m labcore calibrate --family {family} --env metaworld/{task} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
+            f"`python -m labcore calibrate --family {family} --env {env_id_of(task)} --noise-levels 0 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 "
             f"--out assets/results/{path.name}`."
         )
-    fix = f"make it again with `python -m labcore calibrate --family {family} --env metaworld/{task} ... --out assets/results/{path.name}`"
+    fix = f"make it again with `python -m labcore calibrate --family {family} --env {env_id_of(task)} ... --out assets/results/{path.name}`"
     record = read_json_object(path, fix)
     if record.get("family") != family:
         raise ValueError(f"{path.name} is not a {family} calibration (family {record.get('family')!r}); {fix}.")
@@ -196,7 +207,7 @@ def collect_dataset(task: str, dataset: str, scale: StudyScale, seed: int = 0, w
     specs = behaviour_specs(task, dataset)
     indices = [k % len(specs) for k in range(scale.episodes)]
     offset = 0 if dataset == "homogeneous" else 1  # distinct episode seeds for the two datasets
-    jobs = collection_jobs(f"metaworld/{task}", scale.episodes, seed + offset, policy_indices=indices, max_episode_steps=scale.max_episode_steps)
+    jobs = collection_jobs(env_id_of(task), scale.episodes, seed + offset, policy_indices=indices, max_episode_steps=scale.max_episode_steps)
     episodes = run_jobs(jobs, specs, workers, f"{task} {dataset} data", progress)
     for i, ep in enumerate(episodes):
         ep.episode_id = i
@@ -257,7 +268,7 @@ def evaluate_policy(policy, task: str, goals: int, seeds: int, workers: int | No
     """The lab's evaluation protocol for an in-memory policy (saved to a temporary checkpoint for the worker processes)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = save_policy(policy, Path(tmp) / "policy.pt")
-        return evaluate(f"metaworld/{task}", PolicySpec("checkpoint", None, str(path)), n_seeds=seeds, n_goals=goals, workers=workers,
+        return evaluate(env_id_of(task), PolicySpec("checkpoint", None, str(path)), n_seeds=seeds, n_goals=goals, workers=workers,
                         max_episode_steps=max_episode_steps, progress=False)
 
 
@@ -301,6 +312,8 @@ def protocol(scale: StudyScale, task: str, dataset: str, method: str) -> dict:
     scale_record = asdict(replace(scale, tasks=(task,), methods=(name,), seeds=0))
     for field in PLAN_ONLY_FIELDS:
         scale_record.pop(field)
+    if scale_record["eval_goals"] == 50:
+        scale_record.pop("eval_goals")
     record = {"version": PROTOCOL_VERSION, "scale": scale_record,
               "behaviour_levels": behaviour_levels(task), "mixture_std": MIXTURE_STD, "dataset": dataset, "settings": settings}
     if behaviour_family(task) != "mixture":  # added only for the other families, so the uniform-mixture cells keep their hashes
@@ -353,18 +366,19 @@ def prepare_dataset(task: str, dataset: str, scale: StudyScale, workers, progres
     collect_s = time.perf_counter() - clock
     regret_pool, return_pool, stats = label_pool(episodes, scale, 0, workers, progress)
     stats["collect_s"] = collect_s
-    stats["restore_check_max_abs_diff"] = restore_check(f"metaworld/{task}")
+    stats["restore_check_max_abs_diff"] = restore_check(env_id_of(task))
     return PreparedDataset(episodes, EpisodeTensors.from_episodes(episodes), regret_pool, return_pool, stats)
 
 
 def run_study(profile: str, tasks=None, workers: int | None = None, progress: bool = True, cell_dir: Path = CELL_DIR,
               max_cells: int | None = None, scale: StudyScale | None = None, methods=None, training_seeds=None,
-              storage: Path | None = None, ray_address: str | None = None, retries: int = 0, datasets=None) -> dict:
+              storage: Path | None = None, ray_address: str | None = None, retries: int = 0, datasets=None,
+              experiment: str = "ppl-study") -> dict:
     """Run every missing cell of the profile (at most ``max_cells``) through :mod:`labcore.sweep`, then merge all cell files.
 
     ``methods`` / ``training_seeds`` / ``datasets`` restrict what runs *now* (e.g. BC on every task first, to see which
     tasks leave room above BC); the other cells stay planned and are listed as missing in the merged record. Datasets
-    and BC checkpoints are artefacts under ``storage`` (default ``runs/sweeps/ppl-study/<profile>``), remade when a
+    and BC checkpoints are artefacts under ``storage`` (default ``runs/sweeps/<experiment>/<profile>``), remade when a
     cell that needs them finds them missing; a BC checkpoint that comes out different from the one its finished
     cells were trained from (other code, another CPU) makes those of them in the selection run again (the others
     count as missing until a run selects them).
@@ -380,7 +394,7 @@ def run_study(profile: str, tasks=None, workers: int | None = None, progress: bo
             raise ValueError(f"unknown method(s) {sorted(unknown)}; the study has {METHODS + RETURN_CONTRASTS}.")
     cells = sweep_cells(profile, scale, tasks)
     out = Path(cell_dir) / profile
-    storage = Path(storage) if storage is not None else runs_dir("sweeps", "ppl-study", profile)
+    storage = Path(storage) if storage is not None else runs_dir("sweeps", experiment, profile)
     if datasets is not None and set(datasets) - set(DATASETS):
         raise ValueError(f"unknown dataset(s) {sorted(set(datasets) - set(DATASETS))}; the study has {DATASETS}.")
     todo_keys = {c.key for c in Sweep(cells, out, storage).to_run()[0]}
@@ -396,12 +410,12 @@ def run_study(profile: str, tasks=None, workers: int | None = None, progress: bo
         # the finished cells of the selection go along: skipped, unless their BC checkpoint comes out different when remade
         chosen = [c for c in selected if c.key not in todo_keys or c in missing] if missing else []
     planned = sum(1 for c in cells if c.config.get("method") is not None)
-    print(f"ppl-study ({profile}): {planned} cells, {planned - sum(1 for c in cells if c.key in todo_keys and c.config.get('method'))} "
+    print(f"{experiment} ({profile}): {planned} cells, {planned - sum(1 for c in cells if c.key in todo_keys and c.config.get('method'))} "
           f"already done, {len(missing)} to run now", flush=True)
     if chosen:
         run_sweep(with_inputs(cells, chosen), out, storage, ray_address=ray_address, retries=retries, workers=workers, progress=progress,
-                  desc=f"ppl-study {profile}", cell_progress=progress)
-    return merge_cells(profile, scale, tasks, cell_dir)
+                  desc=f"{experiment} {profile}", cell_progress=progress)
+    return merge_cells(profile, scale, tasks, cell_dir, experiment)
 
 
 def with_inputs(cells: list, chosen: list) -> list:
@@ -428,7 +442,7 @@ def sweep_cells(profile: str, scale: StudyScale | None = None, tasks=None) -> li
     scale = scale or SCALES[profile]
     scale_json = json.loads(json.dumps(asdict(scale)))
     # a dataset depends on neither the methods, the seeds nor the tasks planned beside it
-    data_scale = {k: v for k, v in scale_json.items() if k not in ("tasks", "methods", "seeds", "contrast_tasks") + PLAN_ONLY_FIELDS}
+    data_scale = {k: v for k, v in scale_json.items() if k not in ("tasks", "methods", "seeds", "contrast_tasks", "eval_goals") + PLAN_ONLY_FIELDS}
     cells = []
     planned = planned_cells(scale, tasks)
     for task, dataset in dict.fromkeys((t, d) for t, d, _, _ in planned):
@@ -520,7 +534,7 @@ def bc_cell(config: dict, context) -> dict:
     bc_s = time.perf_counter() - t0
     save_policy(policy, context.artefact_dir / "policy.pt")
     t0 = time.perf_counter()
-    ev = evaluate_policy(policy, config["task"], 50, scale.eval_seeds, context.workers, scale.max_episode_steps)
+    ev = evaluate_policy(policy, config["task"], scale.eval_goals, scale.eval_seeds, context.workers, scale.max_episode_steps)
     record = _record(config, ev, [], prep.stats, {}, {"bc": bc_s, "train": 0.0, "evaluate": time.perf_counter() - t0})
     _say(config, ev, record["timings_s"])
     return record
@@ -539,7 +553,7 @@ def method_cell(config: dict, context) -> dict:
                                           seed, config["task"], context.workers, context.progress)
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ev = evaluate_policy(policy, config["task"], 50, scale.eval_seeds, context.workers, scale.max_episode_steps)
+    ev = evaluate_policy(policy, config["task"], scale.eval_goals, scale.eval_seeds, context.workers, scale.max_episode_steps)
     timings = {"bc": context.inputs[bc_key]["timings_s"]["bc"], "train": train_s, "evaluate": time.perf_counter() - t0}
     record = _record(config, ev, history, prep.stats, extra, timings)
     _say(config, ev, timings)
@@ -551,7 +565,7 @@ def _say(config: dict, ev, timings: dict) -> None:
           f"{ev.episodes} episodes (train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s)", flush=True)
 
 
-def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CELL_DIR) -> dict:
+def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CELL_DIR, experiment: str = "ppl-study") -> dict:
     """The study record from the cell files: per task, dataset and method the pooled success with its Wilson interval.
 
     Cells without a current file (missing, of another protocol, or stale: computed from a BC checkpoint or dataset whose
@@ -579,7 +593,7 @@ def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CE
                 s, n = sum(r["successes"] for r in entry["per_seed"]), sum(r["episodes"] for r in entry["per_seed"])
                 entry.update(success_rate=s / n, ci95=list(wilson_interval(s, n)), episodes=n,
                              **seed_summary([r["success_rate"] for r in entry["per_seed"]]))
-    return {"experiment": "ppl-study", "profile": profile, "scale": asdict(scale), "method_settings": METHOD_DEFAULTS,
+    return {"experiment": experiment, "profile": profile, "scale": asdict(scale), "method_settings": METHOD_DEFAULTS,
             "kl_estimators": KL_OF_METHOD, "behaviour_families": {t: behaviour_family(t) for t in results}, "legacy_names": LEGACY_NAMES,
             "labels": "oracle regret (scripted expert's value by state restore); return labels for the *_return contrasts",
             "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}

@@ -40,8 +40,9 @@ def test_families_build_their_behaviour_policies():
 
 
 def test_committed_mixture_calibrations_cover_the_ppl_tasks():
+    from labcore.policies import LIFT_TASK
     from labcore.policy_label_study import PPL_TASKS, behaviour_levels
 
-    for task in PPL_TASKS:
+    for task in PPL_TASKS + (LIFT_TASK,):
         levels = behaviour_levels(task)
         assert 0 < levels["0.5"] < levels["0.2"] < 1, f"{task}: the 20% policy needs more mistakes than the 50% one"

@@ -88,7 +88,7 @@ def test_the_mislocating_mixture_scores_the_expert_for_moved_objects_exactly():
 def test_each_task_keeps_one_behaviour_family_and_uniform_cells_keep_their_protocol():
     from labcore.calibration import FAMILIES
 
-    assert set(study.BEHAVIOUR_FAMILIES) == set(study.PPL_TASKS) and set(study.BEHAVIOUR_FAMILIES.values()) <= set(FAMILIES)
+    assert set(study.BEHAVIOUR_FAMILIES) == set(study.PPL_TASKS) | {"Lift"} and set(study.BEHAVIOUR_FAMILIES.values()) <= set(FAMILIES)
     scale = study.SCALES["paper"]
     uniform = study.protocol(scale, "bin-picking-v3", "homogeneous", "cpl")
     assert "behaviour_family" not in uniform, "cells made before the second family existed keep their hashes"
