@@ -92,8 +92,12 @@ on button pressing, drawer opening and plate sliding (100% on the homogeneous da
 below their BC start (the cells kept in ``assets/results/ppl_study/paper-uniform-mixture/``); those four get biased
 mistakes. Door opening's clone stays near the ceiling under every family measured
 (``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data.
-Lift gets biased mistakes too: on 400 episodes of uniform mistakes at its 50% level (data 56% successful) label-free
-BC succeeded on 84% and 88% of 50 episodes (two training seeds), at the study's ceiling of ``BC_CEILING``."""
+Lift's family is not settled yet. Label-free BC from 400 episodes (30 epochs, two training seeds, 50 evaluation
+episodes each): with uniform mistakes it succeeded on 84% and 88% (homogeneous data, 56% successful), at the study's
+``BC_CEILING``, and on 70% and 86% (heterogeneous, 43%); with the cube mislocated by Meta-World's 10 cm it succeeded
+on none (homogeneous, 45%; heterogeneous, 30%): the clone inherits a bias of about ``eps * 10 cm``, more than the
+gripper's margin. A smaller mislocation for Lift (``MISLOCATION_BY_TASK``) is the next thing to calibrate and measure
+before Lift's data cells are run."""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""
