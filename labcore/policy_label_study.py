@@ -97,7 +97,9 @@ episodes each): with uniform mistakes it succeeded on 84% and 88% (homogeneous d
 ``BC_CEILING``, and on 70% and 86% (heterogeneous, 43%); with the cube mislocated by Meta-World's 10 cm it succeeded
 on none (homogeneous, 45%; heterogeneous, 30%): the clone inherits a bias of about ``eps * 10 cm``, more than the
 gripper's margin. A smaller mislocation for Lift (``MISLOCATION_BY_TASK``) is the next thing to calibrate and measure
-before Lift's data cells are run."""
+before Lift's data cells are run. (These numbers come from a first probe of the same stages; ``python -m
+labcore.benchmarks.behaviour_families --tasks Lift --out assets/results/behaviour_families.json`` measures the
+homogeneous rows into the committed file.)"""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""

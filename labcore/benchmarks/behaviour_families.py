@@ -37,7 +37,9 @@ ROWS = {
     "drawer-open-v3": ("uniform", "mislocate"),
     "plate-slide-v3": ("uniform", "mislocate"),
     "sweep-into-v3": ("uniform", "mislocate"),
+    "Lift": ("uniform", "mislocate"),
 }
+"""Tasks and the distractors measured on each; ``Lift`` (Robosuite) at the sizes of ``labcore.lift.LABEL_STUDY_SCALES``."""
 
 
 def level_for(task: str, distractor: str) -> tuple[float, str]:
@@ -54,14 +56,20 @@ def measure(task: str, distractor: str, workers: int | None, progress: bool) -> 
     import numpy as np
 
     from labcore.calibration import MIXTURE_STD
-    from labcore.policy_label_study import SCALES, evaluate_policy, train_reference
+    from labcore.policies import LIFT_TASK
+    from labcore.policy_label_study import SCALES, env_id_of, evaluate_policy, train_reference
     from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
 
-    scale = SCALES["paper"]
+    if task == LIFT_TASK:
+        from labcore.lift import LABEL_STUDY_SCALES
+
+        scale = LABEL_STUDY_SCALES["paper"]
+    else:
+        scale = SCALES["paper"]
     level, source = level_for(task, distractor)
     clock = time.perf_counter()
     # the homogeneous dataset's own jobs (policy_label_study.collect_dataset with seed 0): the same goals and episode seeds
-    jobs = collection_jobs(f"metaworld/{task}", scale.episodes, 0, policy_indices=[0] * scale.episodes,
+    jobs = collection_jobs(env_id_of(task), scale.episodes, 0, policy_indices=[0] * scale.episodes,
                            max_episode_steps=scale.max_episode_steps)
     spec = PolicySpec("mixture", MIXTURE_STD, epsilon=level, distractor=distractor)
     episodes = run_jobs(jobs, [spec], workers, f"{task} {distractor} data", progress)
