@@ -226,7 +226,8 @@ def distinct_pairs(candidates: np.ndarray, n: int, rng: np.random.Generator, ask
     candidates = np.asarray(candidates)
     asked = set() if asked is None else asked
     m = len(candidates)
-    free = m * (m - 1) // 2 - sum(1 for i, j in asked if i in set(candidates.tolist()) and j in set(candidates.tolist()))
+    members = set(candidates.tolist())
+    free = m * (m - 1) // 2 - sum(1 for i, j in asked if i in members and j in members)
     if n > free:
         raise ValueError(f"{n} new pairs asked of {m} segments with {free} pairs not yet asked.")
     out: list[tuple[int, int]] = []

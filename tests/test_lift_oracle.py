@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from labcore.envs import make_env
-from labcore.oracle import discounted_sum, expert_rollout, oracle_values, restore_check
+from labcore.oracle import expert_rollout, restore_check
 from labcore.policies import LIFT_LOCATIONS, mislocated, mixture_policy, mixture_policy_of, sample_action, scripted_policy
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
 from labcore.sim_state import RobosuiteSnapshot, capture_state, robosuite_objects
 
 pytest.importorskip("robosuite")
@@ -88,18 +87,9 @@ def test_the_snapshot_walks_the_controller_the_robot_and_the_gripper_but_never_c
     assert np.array_equal(env.step(np.zeros(7, np.float32))[0], a)
 
 
-def test_restore_check_and_oracle_values_on_lift_match_a_replay_from_the_reset():
+def test_restore_check_on_lift_is_exact():
+    # the oracle's values on Lift against a replay from the reset: test_policy_label_study's oracle test, parametrised
     assert restore_check(LIFT, at_steps=(10, 50), continuation=30) == 0.0
-    episode = run_jobs(collection_jobs(LIFT, 1, 0, max_episode_steps=60), [PolicySpec("mixture", 0.1, epsilon=0.3)], workers=1, progress=False)[0]
-    values = oracle_values(episode, np.array([0, 25, 60]), 0.99)
-    assert values[2] == 0.0
-    # by hand, without any snapshot: reset as the episode did, replay 25 steps, let the expert finish
-    env = make_env(LIFT, goal=episode.job.env.goal, benchmark_seed=episode.job.env.benchmark_seed, max_episode_steps=60)
-    obs, _ = env.reset(seed=episode.job.seed)
-    for a in episode.actions[:25]:
-        obs, *_ = env.step(a.astype(np.float32))
-    rewards, _ = expert_rollout(env, obs, scripted_policy(LIFT, 0.0), 35)
-    assert values[1] == discounted_sum(rewards, 0.99)
 
 
 def test_lifts_mixture_policy_names_itself_and_mislocates_the_cube_only():

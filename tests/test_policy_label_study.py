@@ -176,17 +176,18 @@ def test_regret_score_hand_case():
     assert regret_score(r[None, 1:3], np.array([v[1]]), np.array([v[3]]), 0.9)[0] == pytest.approx(0.0)
 
 
-def test_oracle_values_follow_the_expert_from_the_stored_states():
-    env_id = "metaworld/drawer-open-v3"
-    episode = run_jobs(collection_jobs(env_id, 1, 0, max_episode_steps=40), [PolicySpec("mixture", 0.1, epsilon=0.3)], workers=1, progress=False)[0]
-    values = oracle_values(episode, np.array([0, 10, 40]), 0.99)
+@pytest.mark.parametrize("env_id, steps, at", [("metaworld/drawer-open-v3", 40, 10), ("robosuite/Lift", 60, 25)])
+def test_oracle_values_follow_the_expert_from_the_stored_states(env_id, steps, at):
+    episode = run_jobs(collection_jobs(env_id, 1, 0, max_episode_steps=steps), [PolicySpec("mixture", 0.1, epsilon=0.3)], workers=1,
+                       progress=False)[0]
+    values = oracle_values(episode, np.array([0, at, steps]), 0.99)
     assert values[2] == 0.0
-    # by hand: replay 10 steps in a fresh environment, then let the expert finish the episode
-    env = make_env(env_id, goal=episode.job.env.goal, benchmark_seed=episode.job.env.benchmark_seed, max_episode_steps=40)
+    # by hand, without any snapshot: replay ``at`` steps in a fresh environment, then let the expert finish the episode
+    env = make_env(env_id, goal=episode.job.env.goal, benchmark_seed=episode.job.env.benchmark_seed, max_episode_steps=steps)
     obs, _ = env.reset(seed=episode.job.seed)
-    for a in episode.actions[:10]:
+    for a in episode.actions[:at]:
         obs, *_ = env.step(a.astype(np.float32))
-    rewards, _ = expert_rollout(env, obs, scripted_policy(env_id, 0.0), 30)
+    rewards, _ = expert_rollout(env, obs, scripted_policy(env_id, 0.0), steps - at)
     assert values[1] == discounted_sum(rewards, 0.99)
 
 
