@@ -78,11 +78,12 @@ def streamed_rollout(recording, model, scene: str, series_prefix: str, env, poli
     """
     from labcore.viz import rerun_scene as rs
 
-    rs.log_model(recording, model, scene, visual_geom_groups(job.env.env_id))
     started, first_time = time.monotonic(), None
 
     def on_pose(step: int, sim_time: float, xpos: np.ndarray, xquat: np.ndarray) -> None:
         nonlocal first_time
+        if step == 0:  # after the episode's reset, which moves sites such as Meta-World's goal
+            rs.log_model(recording, model, scene, visual_geom_groups(job.env.env_id))
         rs.log_pose(recording, model, scene, step, sim_time, xpos, xquat)
         rs.push_live(recording)
         first_time = sim_time if first_time is None else first_time
@@ -166,9 +167,9 @@ def episode_series(episode: Episode, log_probs: Mapping[str, np.ndarray] | None 
     return series
 
 
-def log_rollout(recording, model, scene: str, series_prefix: str, rollout: RecordedRollout,
+def log_rollout(recording, model, scene: str, series_prefix: str | None, rollout: RecordedRollout,
                 log_probs: Mapping[str, np.ndarray] | None = None, window: tuple[int, int] | None = None) -> None:
-    """Scene, poses and per-step series of one rollout.
+    """Scene, poses and per-step series of one rollout (``series_prefix=None``: the scene only).
 
     ``window = (start, length)`` keeps only those steps and renumbers them from 0,
     so that two segments line up on the ``step`` timeline.
@@ -183,14 +184,16 @@ def log_rollout(recording, model, scene: str, series_prefix: str, rollout: Recor
     # series value t belongs to the state after step t (capture t+1)
     if window is None:
         rs.log_trajectory(recording, model, scene, traj)
-        rs.log_step_series(recording, series_prefix, traj.step[1:], series, traj.time[1:])
+        if series_prefix is not None:
+            rs.log_step_series(recording, series_prefix, traj.step[1:], series, traj.time[1:])
         return
     start, length = window
     keep = slice(start, start + length + 1)  # the state before the first step of the window, then one per step
     segment = BodyTrajectory(traj.step[keep] - start, traj.time[keep], traj.xpos[keep], traj.xquat[keep])
     rs.log_trajectory(recording, model, scene, segment)
-    cut = {name: np.asarray(v)[start:start + length] for name, v in series.items()}
-    rs.log_step_series(recording, series_prefix, np.arange(1, length + 1), cut, segment.time[1:])
+    if series_prefix is not None:
+        cut = {name: np.asarray(v)[start:start + length] for name, v in series.items()}
+        rs.log_step_series(recording, series_prefix, np.arange(1, length + 1), cut, segment.time[1:])
 
 
 def _workspace_eye(env, seed: int):
@@ -242,13 +245,17 @@ def record_comparison(env_id: str, policies: Mapping[str, object], rrd_path: str
 
 def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int], window_l: tuple[int, int],
                 policies: Mapping[str, object], rrd_path: str | os.PathLike, label: float | None = 1.0,
-                sides: tuple[str, str] = ("preferred", "rejected")) -> dict[str, RecordedRollout]:
+                sides: tuple[str, str] = ("preferred", "rejected"), outcome: bool = True) -> dict[str, RecordedRollout]:
     """A preference pair's two segments side by side, aligned by step.
 
     ``policies`` (name -> policy or checkpoint), e.g. ``{"current": dpo, "reference": bc}``:
     each gives a ``log_prob/<name>`` series at the behaviour samples. ``label``
     is the probability that the first segment is preferred (1, 0.5 or 0), or
     ``None`` for a query not answered yet (the teacher panel names its sides ``("left", "right")``).
+
+    ``outcome=False`` records what a person asked the query may see and nothing more: the two scenes (sites such as the
+    goal included) and a ``pair/clock`` text with the step and the time; no reward, success, action or log-probability
+    series, and no returns in the ``pair/label`` text (the teacher panel: an answer copied from a plot teaches nothing).
     """
     import rerun as rr
 
@@ -259,20 +266,27 @@ def record_pair(episode_w: Episode, episode_l: Episode, window_w: tuple[int, int
     env = make_env_from_spec(episode_w.job.env)
     model, _ = mujoco_handles(env)
     loaded = {name: _checked_policy(p) for name, p in policies.items()}
+    if not outcome and (policies or label is not None):
+        raise ValueError("a pair recorded without its outcome (outcome=False) is an unanswered query: pass label=None and no policies.")
     sides = {sides[0]: (episode_w, window_w), sides[1]: (episode_l, window_l)}
-    blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], [f"series/{s}" for s in sides], names=list(sides),
-                                          eye=_workspace_eye(env, episode_w.job.seed))
+    series = [f"series/{s}" for s in sides] if outcome else []
+    blueprint = rs.side_by_side_blueprint([f"pair/{s}" for s in sides], series, names=list(sides),
+                                          eye=_workspace_eye(env, episode_w.job.seed), clock=None if outcome else "pair/clock")
     out = {}
     with rs.recording_file(rrd_path, "preference-pair", blueprint=blueprint) as recording:
         lines = ["an unanswered query" if label is None else f"label: P(first segment preferred) = {label:g}"]
         for side, (episode, window) in sides.items():
             rollout = RecordedRollout(episode, resimulate(episode, env))
             logp = {name: log_prob_series(episode, p) for name, p in loaded.items()}
-            log_rollout(recording, model, f"pair/{side}", f"series/{side}", rollout, logp, window)
+            log_rollout(recording, model, f"pair/{side}", f"series/{side}" if outcome else None, rollout, logp, window)
             start, length = window
-            lines.append(f"{side}: episode {episode.episode_id}, steps {start}..{start + length - 1}, "
-                         f"return {episode.rewards[start:start + length].sum():.1f}, success in episode {episode.succeeded}")
+            lines.append(f"{side}: episode {episode.episode_id}, steps {start}..{start + length - 1}" + (
+                f", return {episode.rewards[start:start + length].sum():.1f}, success in episode {episode.succeeded}" if outcome else ""))
             out[side] = rollout
+        if not outcome:
+            traj = next(iter(out.values())).trajectory
+            length = window_w[1]
+            rs.log_clock(recording, "pair/clock", np.arange(length + 1), traj.time[window_w[0]:window_w[0] + length + 1], length)
         recording.log("pair/label", rr.TextDocument("\n".join(lines)), static=True)
     return out
 

@@ -86,20 +86,36 @@ def agreement(record: dict, reference: dict) -> float:
     return float(np.mean([a == b for a, b in both])) if both else float("nan")
 
 
+def reveal_text(answer: str, rewards: np.ndarray) -> str:
+    """What the panel says after a click when it reveals answers: the given ``answer`` beside the side with the larger
+    true return of the query's ``rewards [2, H]``."""
+    returns = np.asarray(rewards, dtype=np.float64).sum(-1)
+    truth = "left" if returns[0] > returns[1] else "right" if returns[1] > returns[0] else "neither"
+    said = {"a": "left", "b": "right", "equal": "equally good", "skip": "skip"}[answer]
+    return (f"Last query: you said <b>{said}</b>; the larger true return was <b>{truth}</b> "
+            f"(left {returns[0]:.1f}, right {returns[1]:.1f}).")
+
+
 class TeacherPanel:
     """Ask a person ``pairs`` one query at a time; answers go to ``labels_path`` as they are given.
 
     ``episodes``: the :class:`labcore.rollouts.Episode` s the pairs index (re-simulated for the view).
     ``show_scenes=False`` skips the 3D view (the tests click through the panel without rendering).
     ``buttons`` maps ``left``, ``right``, ``equal``, ``skip`` to the ipywidgets buttons (``panel.buttons['left'].click()``).
+
+    The view shows what a person judging the query would see: the two scenes with the target drawn, the step and the
+    time, and no reward, return or success flag (:func:`labcore.replay.record_pair` with ``outcome=False``).
+    ``reveal=True`` says after each click which segment had the larger true return (for a lesson that shows the
+    agreement as the student goes); never before the click.
     """
 
     def __init__(self, episodes, pairs: SegmentPairs, labels_path: str | os.PathLike, env_id: str, show_scenes: bool = True,
-                 height: int = 420, on_done=None):
+                 height: int = 420, on_done=None, reveal: bool = False):
         import ipywidgets as widgets
 
         self.on_done = on_done  # called with the labels record once the last query is answered (PanelOnlineRun learns then)
         self.episodes, self.pairs, self.path, self.show_scenes, self.height = episodes, pairs, Path(labels_path), show_scenes, height
+        self.reveal, self.revealed = reveal, ""
         if self.path.exists():
             self.record = read_labels(self.path)
             if self.record["queries"] != new_labels_record(env_id, pairs, "student")["queries"] or self.record["env_id"] != env_id:
@@ -132,6 +148,8 @@ class TeacherPanel:
             raise RuntimeError("every query is answered already.")
         self.record["answers"][self.current] = answer
         write_json_atomic(self.path, self.record)
+        if self.reveal:
+            self.revealed = reveal_text(answer, self.pairs.rewards[self.current])
         self.current = self._first_unanswered()
         self._show()
         if self.done and self.on_done is not None:
@@ -142,12 +160,14 @@ class TeacherPanel:
         total = len(self.record["answers"])
         for button in self.buttons.values():
             button.disabled = self.done
+        before = f"{self.revealed}<br>" if self.revealed else ""
         if self.done:
-            self.header.value = f"<b>All {total} queries answered.</b> The labels are in <code>{self.path.name}</code>."
+            self.header.value = before + f"<b>All {total} queries answered.</b> The labels are in <code>{self.path.name}</code>."
             self.scene.children = ()
             return
-        self.header.value = (f"<b>Query {self.current + 1} of {total}</b> ({answered} answered). Which segment does the task better? "
-                             "Both play on one step counter: drag the timeline to compare them step by step.")
+        self.header.value = before + (f"<b>Query {self.current + 1} of {total}</b> ({answered} answered). Which segment does the task better? "
+                                      "Both start from the same situation and play on one step counter: drag the timeline to compare "
+                                      "them step by step.")
         if self.show_scenes:
             self._render(self.current)
 
@@ -158,17 +178,85 @@ class TeacherPanel:
         (ea, eb), (sa, sb), H = self.pairs.episode[index], self.pairs.start[index], self.pairs.length
         with tempfile.TemporaryDirectory() as tmp:
             rrd = Path(tmp) / "query.rrd"
-            record_pair(self.episodes[ea], self.episodes[eb], (int(sa), H), (int(sb), H), {}, rrd, label=None, sides=("left", "right"))
+            record_pair(self.episodes[ea], self.episodes[eb], (int(sa), H), (int(sb), H), {}, rrd, label=None, sides=("left", "right"),
+                        outcome=False)
             data = rrd.read_bytes()
         viewer = InlineViewer(height=self.height)  # a fresh viewer per query: the previous query's recording goes with it
         viewer.send_rrd(data)
         self.scene.children = (viewer.widget,)
 
 
-def click_for(panel: TeacherPanel, teacher: Teacher, rng: np.random.Generator) -> str:
-    """Let a scripted teacher press the button for the panel's current query (headless runs and tests); returns the button."""
+def same_start_pairs(episodes, starts, n: int, length: int, rng: np.random.Generator) -> SegmentPairs:
+    """``n`` different queries, each the same ``length``-step slot of two episodes that began from the same situation.
+
+    ``starts [E]`` names the situation (goal and initial state) episode ``i`` began from; two episodes with the same
+    start are *twins*, whether one policy played both (with different action noise) or two policies did. Comparing the
+    same slot of twins leaves only how they acted to judge: the answer follows the regret of the actions, as CPL and
+    PPL assume, instead of where and when a segment was cut. Drawn without replacement over every (twin pair, slot), so
+    no query is asked twice; each query's sides in random order. ``rewards`` are kept for a scripted teacher and for
+    revealing the answer after a click, never shown before it.
+    """
+    starts = np.asarray(starts)
+    if len(starts) != len(episodes):
+        raise ValueError(f"one start per episode: {len(episodes)} episodes, {len(starts)} starts.")
+    slots = min(len(ep) for ep in episodes) // length
+    candidates = [(i, j, k) for i in range(len(episodes)) for j in range(i + 1, len(episodes)) if starts[i] == starts[j]
+                  for k in range(slots)]
+    if n > len(candidates):
+        raise ValueError(f"{n} distinct queries asked of {len(candidates)} (twin pair, slot) combinations; ask fewer, or play more "
+                         "episodes from each start.")
+    if not candidates:
+        raise ValueError("no two episodes share a start: twin queries need at least two episodes per start.")
+    chosen = np.asarray(candidates)[rng.choice(len(candidates), size=n, replace=False)]
+    swap = rng.random(n) < 0.5
+    first, second = np.where(swap, chosen[:, 1], chosen[:, 0]), np.where(swap, chosen[:, 0], chosen[:, 1])
+    start = np.stack([chosen[:, 2], chosen[:, 2]], axis=1) * length
+    rewards = np.stack([[episodes[a].rewards[s:s + length], episodes[b].rewards[s:s + length]]
+                        for a, b, s in zip(first, second, start[:, 0])]).reshape(n, 2, length)
+    return SegmentPairs(episode=np.stack([first, second], axis=1), start=start, length=length, rewards=rewards)
+
+
+def play_from(env_id: str, actor, goal: int, benchmark_seed: int, seed: int, max_episode_steps: int):
+    """One episode of ``actor`` (a squashed-Gaussian actor) from ``goal`` of ``benchmark_seed``, its action noise from ``seed``,
+    with the body poses the panel re-simulates (:class:`labcore.rollouts.Episode`)."""
+    from labcore.envs import EnvSpec, make_env_from_spec
+    from labcore.replay import rollout_with_poses
+    from labcore.rollouts import EpisodeJob
+
+    spec = EnvSpec(env_id, goal=goal, benchmark_seed=benchmark_seed, max_episode_steps=max_episode_steps)
+    return rollout_with_poses(make_env_from_spec(spec), actor, EpisodeJob(spec, seed=seed)).episode
+
+
+def train_on_answers(method: str, actor, episodes, pairs: SegmentPairs, record: dict, updates: int, config, seed: int):
+    """A copy of ``actor`` after ``updates`` steps of offline ``method`` (``ppl`` or ``cpl``, :func:`labcore.online_ppl.train_on_pairs`)
+    on the answered queries of a labels ``record`` about ``pairs`` of ``episodes`` (played by squashed-Gaussian actors,
+    so each segment's label is its actor's distribution). With no answer the copy is returned untrained."""
+    import copy
+
+    import torch
+
+    from labcore.online import segments_of_pairs
+    from labcore.online_ppl import train_on_pairs
+
+    if record["queries"] != new_labels_record(record["env_id"], pairs, "")["queries"]:
+        raise ValueError("the labels record answers other queries than these pairs.")
+    trained = copy.deepcopy(actor)
+    keep, y = labels_of(record)
+    if len(keep):
+        torch.manual_seed(seed)
+        store, index = segments_of_pairs(episodes, pairs, squashed_gaussian_labels=True)
+        train_on_pairs(method, trained, torch.optim.Adam(trained.parameters(), lr=config.lr), store, index[keep], y, updates, config,
+                       np.random.default_rng(seed))
+    return trained
+
+
+def click_for(panel: TeacherPanel, teacher: Teacher, rng: np.random.Generator, inverted: bool = False) -> str:
+    """Let a scripted teacher press the button for the panel's current query (headless runs and tests); returns the button.
+    ``inverted``: press the other side (a teacher who has the task backwards; ties and skips unchanged)."""
     labels, answered = teacher.label(panel.pairs.rewards[panel.current][None], rng)
     button = "skip" if not answered[0] else {1.0: "left", 0.0: "right", 0.5: "equal"}[float(labels[0])]
+    if inverted:
+        button = {"left": "right", "right": "left"}.get(button, button)
     panel.buttons[button].click()
     return button
 
@@ -178,7 +266,7 @@ class PanelOnlineRun:
 
     Each round: ``config.episodes_per_round`` episodes of the current policy, in twins (same goal and initial state,
     different action noise; Meta-World tasks, whose reset is the same for a goal whatever the seed),
-    ``config.queries_per_round`` twin queries in a :class:`TeacherPanel` (labels file ``round<k>.json`` under
+    ``config.queries_per_round`` distinct twin queries (:func:`same_start_pairs`) in a :class:`TeacherPanel` (labels file ``round<k>.json`` under
     ``labels_dir``); when the last one is answered the policy makes ``config.updates_per_round`` steps on every answer
     so far (:func:`labcore.online_ppl.train_on_pairs`), is evaluated, and the next round's queries appear. Started
     again on the same folder it replays the rounds already answered (same seeds, same episodes, same queries).
@@ -215,29 +303,19 @@ class PanelOnlineRun:
         return self.round >= self.rounds
 
     def _start_round(self) -> None:
-        from labcore.envs import GOALS_PER_SEED, EnvSpec, make_env_from_spec
+        from labcore.envs import GOALS_PER_SEED
         from labcore.online import episode_seed
-        from labcore.replay import rollout_with_poses
-        from labcore.rollouts import EpisodeJob
 
         cfg, episodes = self.config, []
         for e in range(cfg.episodes_per_round):
             situation = self.round * cfg.episodes_per_round // 2 + e // 2
-            spec = EnvSpec(self.env_id, goal=situation % GOALS_PER_SEED, benchmark_seed=0, max_episode_steps=cfg.max_episode_steps)
-            job = EpisodeJob(spec, seed=episode_seed(self.seed, "train", self.round * cfg.episodes_per_round + e))
-            episode = rollout_with_poses(make_env_from_spec(spec), self.actor, job).episode
+            episode = play_from(self.env_id, self.actor, situation % GOALS_PER_SEED, 0,
+                                episode_seed(self.seed, "train", self.round * cfg.episodes_per_round + e), cfg.max_episode_steps)
             episode.episode_id = e
             episodes.append(episode)
-        slots = cfg.max_episode_steps // cfg.segment
-        twin = self.rng.integers(0, cfg.episodes_per_round // 2, size=cfg.queries_per_round)
-        slot = self.rng.integers(0, slots, size=cfg.queries_per_round)
-        swap = self.rng.random(cfg.queries_per_round) < 0.5
-        first, second = 2 * twin + swap, 2 * twin + 1 - swap
-        start = np.stack([slot, slot], axis=1) * cfg.segment
-        rewards = np.stack([[episodes[a].rewards[s:s + cfg.segment], episodes[b].rewards[s:s + cfg.segment]]
-                            for a, b, s in zip(first, second, start[:, 0])])
         self._episodes = episodes
-        self._round_pairs = SegmentPairs(episode=np.stack([first, second], axis=1), start=start, length=cfg.segment, rewards=rewards)
+        # distinct twin queries: the same slot of episodes 2k and 2k + 1, no query twice
+        self._round_pairs = same_start_pairs(episodes, np.arange(cfg.episodes_per_round) // 2, cfg.queries_per_round, cfg.segment, self.rng)
         self.panel = TeacherPanel(episodes, self._round_pairs, self.labels_dir / f"round{self.round}.json", self.env_id,
                                   show_scenes=self.show_scenes, on_done=self._learn)
         self.slot.children = (self.panel.widget,)

@@ -519,3 +519,17 @@ def test_every_committed_online_cell_is_current_after_config_fields_were_added()
     committed = {p.name for p in Path(RESULTS_DIR / "online_study" / "cells").glob("*.json")}
     current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
     assert committed and current == committed, f"stale: {sorted(committed - current)}"
+
+
+def test_the_online_learning_benchmarks_verdict_by_hand():
+    from labcore.benchmarks.online_learns import parse_overrides, verdict
+
+    v = verdict([100.0, 110.0, 90.0], [200.0, 230.0, 180.0])  # rises 100, 120, 90: mean 103.3, sd 15.3; noise sd(start) = 10
+    assert v["rise_by_seed"] == [100.0, 120.0, 90.0] and v["seed_noise"] == pytest.approx(10.0)
+    half = 4.302653 * np.std([100, 120, 90], ddof=1) / np.sqrt(3)
+    assert v["rise_ci95"] == pytest.approx([310 / 3 - half, 310 / 3 + half], rel=1e-5) and v["learns"]
+    assert not verdict([100.0, 110.0, 90.0], [200.0, 105.0, 180.0])["learns"]  # one seed falls
+    assert not verdict([100.0, 160.0, 40.0], [110.0, 175.0, 50.0])["learns"]  # rises of 10-15 inside a start spread of 60
+    assert parse_overrides(["kl=exact", "replay_window=300", "lookahead=50"]) == {"kl": "exact", "replay_window": 300, "lookahead": 50}
+    with pytest.raises(ValueError, match="field=value"):
+        parse_overrides(["kl"])

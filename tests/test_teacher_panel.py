@@ -105,7 +105,7 @@ def test_an_online_run_learns_from_the_panels_answers(tmp_path):
     from labcore.sac import SquashedGaussianActor
     from labcore.teacher_panel import PanelOnlineRun
 
-    cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=2, queries_per_round=3, updates_per_round=4,
+    cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=4, queries_per_round=3, updates_per_round=4,
                                  batch_size=4, hidden=(16,))
     torch.manual_seed(0)
     actor = SquashedGaussianActor(39, 4, cfg.hidden, cfg.log_std_bounds)
@@ -124,6 +124,8 @@ def test_an_online_run_learns_from_the_panels_answers(tmp_path):
     # twins: each query compares one slot of two episodes that started in the same state
     pairs = run._round_pairs
     assert (pairs.episode[:, 0] // 2 == pairs.episode[:, 1] // 2).all() and (pairs.start[:, 0] == pairs.start[:, 1]).all()
+    asked = {(min(e), max(e), s) for e, s in zip(pairs.episode.tolist(), pairs.start[:, 0].tolist())}
+    assert len(asked) == len(pairs.episode)  # no query asked twice in a round
     first, second = run._episodes[pairs.episode[0, 0]], run._episodes[pairs.episode[0, 1]]
     assert np.array_equal(first.observations[0], second.observations[0])
     with pytest.raises(ValueError, match="not a Meta-World task"):
@@ -152,3 +154,80 @@ def test_a_restarted_online_panel_run_replays_the_answered_rounds(tmp_path):
     second = PanelOnlineRun("metaworld/reach-v3", fresh(), cfg, rounds=2, labels_dir=tmp_path, seed=1, show_scenes=False, eval_episodes=1)
     assert second.round == 1 and second.targets == first.targets  # round 0 was learned again from its file
     assert all(torch.equal(a, b) for a, b in zip(first.actor.parameters(), second.actor.parameters()))
+
+
+def reach_twins(actor, starts, steps, seed):
+    from labcore.teacher_panel import play_from
+
+    episodes = []
+    for k in range(starts):
+        for twin in range(2):
+            episode = play_from("metaworld/reach-v3", actor, k, 0, 1000 * seed + 2 * k + twin, steps)
+            episode.episode_id = len(episodes)
+            episodes.append(episode)
+    return episodes
+
+
+def test_same_start_pairs_are_distinct_twin_queries():
+    import torch
+
+    from labcore.sac import SquashedGaussianActor
+    from labcore.teacher_panel import same_start_pairs
+
+    torch.manual_seed(0)
+    episodes = reach_twins(SquashedGaussianActor(39, 4, (16,), (-5.0, 2.0)), starts=3, steps=20, seed=0)
+    starts = np.arange(6) // 2
+    pairs = same_start_pairs(episodes, starts, 6, 10, np.random.default_rng(0))  # 3 twin pairs x 2 slots: every query once
+    assert sorted((min(e), max(e), s) for e, s in zip(pairs.episode.tolist(), pairs.start[:, 0].tolist())) == [
+        (0, 1, 0), (0, 1, 10), (2, 3, 0), (2, 3, 10), (4, 5, 0), (4, 5, 10)]
+    assert (pairs.start[:, 0] == pairs.start[:, 1]).all() and (starts[pairs.episode[:, 0]] == starts[pairs.episode[:, 1]]).all()
+    for (a, b), s, r in zip(pairs.episode, pairs.start[:, 0], pairs.rewards):
+        np.testing.assert_array_equal(r, [episodes[a].rewards[s:s + 10], episodes[b].rewards[s:s + 10]])
+        assert np.array_equal(episodes[a].observations[0], episodes[b].observations[0])  # twins start in one state
+    swapped = [(p.episode[:, 0] > p.episode[:, 1]).mean() for p in (same_start_pairs(episodes, starts, 6, 10, np.random.default_rng(k))
+                                                                        for k in range(1, 9))]
+    assert 0.2 < np.mean(swapped) < 0.8  # sides in random order
+    with pytest.raises(ValueError, match="7 distinct queries asked of 6"):
+        same_start_pairs(episodes, starts, 7, 10, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="one start per episode"):
+        same_start_pairs(episodes, starts[:4], 2, 10, np.random.default_rng(0))
+
+
+def test_the_panel_reveals_the_true_answer_only_after_the_click(tmp_path):
+    panel = TeacherPanel([], PAIRS, tmp_path / "labels.json", "metaworld/bin-picking-v3", show_scenes=False, reveal=True)
+    assert "return" not in panel.header.value
+    panel.buttons["right"].click()  # query 0: returns 16 (left) and 8 (right)
+    assert "you said <b>right</b>; the larger true return was <b>left</b>" in panel.header.value and "Query 2 of 4" in panel.header.value
+    quiet = TeacherPanel([], PAIRS, tmp_path / "quiet.json", "metaworld/bin-picking-v3", show_scenes=False)
+    quiet.buttons["right"].click()
+    assert "return" not in quiet.header.value  # a lesson that does not reveal never shows it
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_policy_trained_on_inverted_answers_ends_worse_than_on_good_ones(tmp_path, seed):
+    """The student's answers decide the outcome: the panel driven by the oracle and by a teacher who has the task backwards,
+    on the same twin queries of the lab's own reach episodes; offline PPL from the same start on each set of answers."""
+    import torch
+
+    from labcore.online import GoalEnvironments, evaluate_actor
+    from labcore.online_ppl import OnlinePreferenceConfig
+    from labcore.sac import SquashedGaussianActor
+    from labcore.teacher_panel import click_for, same_start_pairs, train_on_answers
+
+    steps, segment = 100, 25
+    cfg = OnlinePreferenceConfig(max_episode_steps=steps, segment=segment, batch_size=32, hidden=(64, 64))
+    torch.manual_seed(seed)
+    actor = SquashedGaussianActor(39, 4, cfg.hidden, cfg.log_std_bounds)
+    episodes = reach_twins(actor, starts=12, steps=steps, seed=seed)
+    pairs = same_start_pairs(episodes, np.arange(len(episodes)) // 2, 12 * (steps // segment), segment, np.random.default_rng(seed))
+    envs = GoalEnvironments("metaworld/reach-v3", steps)
+    final = {}
+    for inverted in (False, True):
+        panel = TeacherPanel(episodes, pairs, tmp_path / f"inverted{inverted}.json", "metaworld/reach-v3", show_scenes=False)
+        rng = np.random.default_rng(seed)
+        while not panel.done:
+            click_for(panel, Teacher(), rng, inverted=inverted)
+        trained = train_on_answers("ppl", actor, episodes, pairs, read_labels(panel.path), 300, cfg, seed)
+        final[inverted] = evaluate_actor(envs, trained, 10, seed).mean_return
+    start = evaluate_actor(envs, actor, 10, seed).mean_return
+    assert final[True] < start < final[False], (start, final)

@@ -13,7 +13,7 @@ from labcore.replay import (ReplayMismatchError, log_rollout, record_comparison,
 from labcore.rollouts import EpisodeJob, PolicySpec
 from labcore.viz import rerun_scene as rs
 from labcore.viz.meshcat_scene import Y_TO_Z, external_references, rollout_html
-from labcore.viz.mujoco_geometry import body_names, geom_colour, quat_wxyz_to_xyzw, visual_geoms
+from labcore.viz.mujoco_geometry import body_names, geom_colour, quat_wxyz_to_xyzw, scene_parts, visual_geoms, visual_sites
 
 ENVS = ["metaworld/bin-picking-v3", "metaworld/peg-insert-side-v3", "dmc/point_mass-easy", "robosuite/Lift"]
 
@@ -25,6 +25,79 @@ def renderer_geoms(model, data, groups=(0, 1, 2)):
     option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
     mujoco.mjv_updateScene(model, data, option, mujoco.MjvPerturb(), mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
     return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == mujoco.mjtObj.mjOBJ_GEOM}
+
+
+def renderer_sites(model, data, groups=(0, 1, 2)):
+    """(site id -> rgba) of the sites MuJoCo's renderer puts in a scene with site ``groups`` shown, less those it draws fully
+    transparent (Robosuite parks its marker sites at alpha -1)."""
+    scene = mujoco.MjvScene(model, maxgeom=10_000)
+    option = mujoco.MjvOption()
+    option.sitegroup[:] = [1 if g in groups else 0 for g in range(len(option.sitegroup))]
+    mujoco.mjv_updateScene(model, data, option, mujoco.MjvPerturb(), mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
+    return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == mujoco.mjtObj.mjOBJ_SITE and g.rgba[3] > 0}
+
+
+def test_sites_follow_the_renderer_on_a_hand_made_model():
+    xml = """<mujoco><asset><material name="blue" rgba="0 0 1 1"/></asset><worldbody>
+      <site name="target" type="sphere" size=".03" rgba="1 0 0 1" pos=".5 0 0"/>
+      <site name="hidden_group" type="sphere" size=".03" group="4" pos="1 0 0"/>
+      <site name="transparent" type="box" size=".1 .1 .1" rgba="0 1 0 0"/>
+      <body name="arm" pos="0 0 1"><geom type="box" size=".1 .1 .1"/>
+        <site name="tip" type="box" size=".01 .02 .03" material="blue" pos="0 0 .2"/></body>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    reference = renderer_sites(model, data)
+    sites = visual_sites(model)
+    assert [s.name for s in sites] == ["site_target", "site_tip"] and sorted(reference) == [s.geom_id for s in sites]
+    for site in sites:
+        np.testing.assert_allclose(site.rgba, reference[site.geom_id], atol=1e-6)
+    tip = sites[1]
+    assert tip.kind == "box" and tip.body_id == 1 and tip.pos.tolist() == [0, 0, 0.2] and tip.size.tolist() == pytest.approx([0.01, 0.02, 0.03])
+    assert [s.name for s in visual_sites(model, groups=(4,))] == ["site_hidden_group"]
+    assert [p.name for p in scene_parts(model)][-2:] == ["site_target", "site_tip"]  # geoms, then sites
+
+
+@pytest.mark.parametrize("env_id", ENVS + ["metaworld/reach-v3"])
+def test_visual_sites_are_the_renderers(env_id):
+    env = make_env(env_id)
+    env.reset(seed=0)
+    model, data = mujoco_handles(env)
+    groups = visual_geom_groups(env_id)
+    reference = renderer_sites(model, data, groups)
+    sites = visual_sites(model, groups)
+    assert sorted(s.geom_id for s in sites) == sorted(reference)
+    for site in sites:
+        np.testing.assert_allclose(site.rgba, reference[site.geom_id], atol=1e-6)
+
+
+def static_value(path, entity, column):
+    """The first row of a static column of ``entity`` in a recording."""
+    from rerun.chunk import RrdReader
+
+    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+        if chunk.entity_path == "/" + entity.strip("/") and not chunk.timeline_names:
+            batch = chunk.to_record_batch()
+            if column in batch.schema.names:
+                return batch.column(column).to_pylist()[0]
+    raise KeyError(f"{entity} has no static {column}")
+
+
+def test_reachs_target_is_drawn_where_the_episode_put_it(tmp_path):
+    """Reach's target is a site moved at every reset: each recorded scene draws it at its own episode's goal."""
+    path = tmp_path / "reach.rrd"
+    rollouts = record_rollouts("metaworld/reach-v3", PolicySpec("scripted", 0.3), 2, path, max_episode_steps=5, progress=False)
+    targets = []
+    for i, rollout in enumerate(rollouts):
+        env = make_env_from_spec(rollout.episode.job.env)
+        env.reset(seed=rollout.episode.job.seed)
+        target = np.asarray(env.unwrapped._target_pos)
+        world = body_names(mujoco_handles(env)[0])[0]
+        drawn = static_value(path, f"episode_{i}/bodies/{world}/site_goal", "Transform3D:translation")
+        np.testing.assert_allclose(np.array(drawn).ravel(), target, atol=1e-6)
+        targets.append(target)
+    assert np.linalg.norm(targets[0] - targets[1]) > 0.01  # two goals, two places: not one static marker
 
 
 def test_colours_and_visibility_follow_the_renderer_on_a_hand_made_model():
@@ -71,9 +144,10 @@ def test_recorded_scene_poses_and_series_match_the_simulator(env_id, tmp_path):
     (rollout,) = record_rollouts(env_id, PolicySpec("scripted", 0.3), 1, path, max_episode_steps=steps, progress=False)
     env = make_env_from_spec(rollout.episode.job.env)
     model, data = mujoco_handles(env)
-    # one shape entity per visual geom of the model
+    env.reset(seed=rollout.episode.job.seed)  # sites' colours and places are set at the reset (Robosuite hides its markers there)
+    # one shape entity per visual geom and site of the model
     names = body_names(model)
-    expected = sorted(f"/episode_0/bodies/{names[g.body_id]}/{g.name}" for g in visual_geoms(model, visual_geom_groups(env_id)))
+    expected = sorted(f"/episode_0/bodies/{names[g.body_id]}/{g.name}" for g in scene_parts(model, visual_geom_groups(env_id)))
     assert rs.geometry_entities(path, "episode_0") == expected
     # body poses equal MjData at sampled steps of an independent run of the same job
     fresh = {}
@@ -178,7 +252,7 @@ def test_preference_pair_segments_are_aligned_and_labelled(tmp_path):
     path = tmp_path / "pair.rrd"
     record_pair(episodes[0], episodes[1], (5, 16), (10, 16), {"current": current, "reference": reference}, path, label=1.0)
     for side, (episode, start) in {"preferred": (episodes[0], 5), "rejected": (episodes[1], 10)}.items():
-        assert len(rs.geometry_entities(path, f"pair/{side}")) == len(visual_geoms(mujoco_handles(env)[0]))
+        assert len(rs.geometry_entities(path, f"pair/{side}")) == len(scene_parts(mujoco_handles(env)[0]))
         reward = rs.read_columns(path, f"series/{side}/reward")
         assert reward["step"] == list(range(1, 17))  # both segments renumbered from their start
         np.testing.assert_allclose([v[0] for v in reward["Scalars:scalars"]], episode.rewards[start:start + 16])
@@ -317,3 +391,34 @@ def test_rerun_blueprint_has_one_plot_per_kind_of_series_and_a_framed_scene():
     assert [view.name for view in plots.contents] == [f"episode_0: {kind}" for kind in rs.SERIES_PLOTS]
     view = rs.scene_view("episode_0", "episode_0", (np.array([0.0, 0.6, 0.2]), np.array([1.0, 1.2, 0.9])))
     assert view.properties["EyeControls3D"] is not None
+
+
+def test_an_unanswered_query_shows_the_scenes_the_target_and_the_clock_but_no_outcome(tmp_path):
+    """What the teacher panel records: both scenes with reach's target, the step and the time; no reward, success, action
+    or log-probability series, and no returns in the text (a student could copy the answer from them)."""
+    from labcore.policies import scripted_policy
+
+    env_id = "metaworld/reach-v3"
+    episodes = []
+    for i in range(2):  # twins: one goal, two noise draws
+        spec = EnvSpec(env_id, goal=3, benchmark_seed=0, max_episode_steps=30)
+        episode = rollout_with_poses(make_env_from_spec(spec), scripted_policy(env_id, 0.3), EpisodeJob(spec, seed=10 + i)).episode
+        episode.episode_id = i
+        episodes.append(episode)
+    path = tmp_path / "query.rrd"
+    record_pair(episodes[0], episodes[1], (10, 12), (10, 12), {}, path, label=None, sides=("left", "right"), outcome=False)
+    entities = rs.read_entities(path)
+    assert not [e for e in entities if e.startswith("/series")]
+    world = body_names(mujoco_handles(make_env_from_spec(episodes[0].job.env))[0])[0]
+    assert {f"/pair/left/bodies/{world}/site_goal", f"/pair/right/bodies/{world}/site_goal"} <= set(entities)
+    clock = rs.read_columns(path, "pair/clock")
+    assert clock["step"] == list(range(13))
+    text = [t[0] if isinstance(t, list) else t for t in clock["TextDocument:text"]]
+    assert text[0] == "step 0 of 12, 0.00 s" and text[-1].startswith("step 12 of 12, ")
+    label = static_value(path, "pair/label", "TextDocument:text")
+    label = label[0] if isinstance(label, list) else label
+    assert "episode 0, steps 10..21" in label and "return" not in label and "success" not in label
+    record_pair(episodes[0], episodes[1], (10, 12), (10, 12), {}, tmp_path / "shown.rrd", label=None)
+    assert "return" in str(static_value(tmp_path / "shown.rrd", "pair/label", "TextDocument:text"))  # the same pair with its outcome
+    with pytest.raises(ValueError, match="unanswered query"):
+        record_pair(episodes[0], episodes[1], (10, 12), (10, 12), {}, tmp_path / "bad.rrd", label=1.0, outcome=False)

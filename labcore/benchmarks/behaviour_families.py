@@ -1,19 +1,28 @@
 """Which behaviour family leaves label-free BC room to improve, measured: data success against BC success.
 
-    python -m labcore.benchmarks.behaviour_families [--tasks T ...] [--out FILE.json]
+    python -m labcore.benchmarks.behaviour_families [--tasks T ...] [--datasets homogeneous heterogeneous]
+        [--distractors D ...] [--episodes N ...] [--bc-seeds S ...] [--out FILE.json]
 
-(``--tasks`` with an existing ``--out`` measures those tasks again and keeps the other rows.)
+(With an existing ``--out``, the rows measured replace the same rows there (task, family, dataset, size) and the
+others stay, with the commands that made them.)
 
 A preference method can only show what its labels add on a task where BC, the
 start of every method, does not already succeed. For each task and each
 behaviour family of :class:`labcore.policies.UniformMixtureScriptedPolicy`
 (``uniform``, ``reverse``, ``mislocate``) at the level that gives about 50%
-success (the committed calibration where there is one, else ``FIXED_LEVELS``),
-this runs exactly the PPL study's paper-profile stages for a homogeneous
-dataset (:mod:`labcore.policy_label_study`: the same 400 episode jobs, from
-benchmark seeds 1000 and up, and BC with training seed 0) and evaluates the clone on the 50 goals
-of evaluation seed 0 (deterministic actions). It prints, per row, the data's
+success (the committed calibration where there is one, else ``FIXED_LEVELS``;
+the heterogeneous dataset alternates the 20% and the 50% levels), this runs
+exactly the PPL study's paper-profile stages for a dataset
+(:mod:`labcore.policy_label_study`: the same episode jobs, from benchmark
+seeds 1000 and up, and BC) and evaluates the clone on the 50 goals of
+evaluation seed 0 (deterministic actions). It prints, per row, the data's
 success and the clone's.
+
+``--episodes`` measures smaller datasets too: the first ``N`` episodes of the
+same jobs, which is exactly the dataset a study with ``episodes = N`` collects.
+``--bc-seeds`` trains one clone per training seed: a clone's success can
+depend on its seed as much as on the data (on Lift, 200 episodes gave 22%,
+30% and 98% for seeds 0-2), so a row gives each seed's and their mean.
 """
 
 from __future__ import annotations
@@ -42,17 +51,23 @@ ROWS = {
 """Tasks and the distractors measured on each; ``Lift`` (Robosuite) at the sizes of ``labcore.lift.LABEL_STUDY_SCALES``."""
 
 
-def level_for(task: str, distractor: str) -> tuple[float, str]:
-    """The 50% level of ``distractor`` on ``task`` and where it came from."""
+def level_for(task: str, distractor: str, target: str = "0.5") -> tuple[float, str]:
+    """The level of ``distractor`` on ``task`` for data success ``target`` (``"0.5"`` or ``"0.2"``) and where it came from."""
     from labcore.paths import RESULTS_DIR
 
     if (task, distractor) in FIXED_LEVELS:
+        if target != "0.5":
+            raise ValueError(f"{task} {distractor} has a hand-chosen 50% level only; calibrate it for a heterogeneous row.")
         return FIXED_LEVELS[(task, distractor)], "fixed"
     name = f"{CALIBRATED[distractor]}_calibration_{task}.json"
-    return float(json.loads((RESULTS_DIR / name).read_text())["targets"]["0.5"]), name
+    return float(json.loads((RESULTS_DIR / name).read_text())["targets"][target]), name
 
 
-def measure(task: str, distractor: str, workers: int | None, progress: bool) -> dict:
+def measure(task: str, distractor: str, workers: int | None, progress: bool, dataset: str = "homogeneous",
+            sizes: tuple[int, ...] | None = None, bc_seeds: tuple[int, ...] = (0,)) -> list[dict]:
+    """Rows of one task, family and dataset: one per dataset size (``sizes``; the paper scale's when ``None``)."""
+    import dataclasses
+
     import numpy as np
 
     from labcore.calibration import MIXTURE_STD
@@ -66,23 +81,48 @@ def measure(task: str, distractor: str, workers: int | None, progress: bool) -> 
         scale = LABEL_STUDY_SCALES["paper"]
     else:
         scale = SCALES["paper"]
-    level, source = level_for(task, distractor)
+    sizes = tuple(sorted(sizes or (scale.episodes,)))
+    targets = ("0.5",) if dataset == "homogeneous" else ("0.2", "0.5")
+    levels = [level_for(task, distractor, t) for t in targets]
     clock = time.perf_counter()
-    # the homogeneous dataset's own jobs (policy_label_study.collect_dataset with seed 0): the same goals and episode seeds
-    jobs = collection_jobs(env_id_of(task), scale.episodes, 0, policy_indices=[0] * scale.episodes,
+    # the dataset's own jobs (policy_label_study.collect_dataset with seed 0): the same goals and episode seeds; the first
+    # n jobs of the largest size are the jobs of a dataset of n
+    n = sizes[-1]
+    jobs = collection_jobs(env_id_of(task), n, 0 if dataset == "homogeneous" else 1, policy_indices=[k % len(levels) for k in range(n)],
                            max_episode_steps=scale.max_episode_steps)
-    spec = PolicySpec("mixture", MIXTURE_STD, epsilon=level, distractor=distractor)
-    episodes = run_jobs(jobs, [spec], workers, f"{task} {distractor} data", progress)
+    specs = [PolicySpec("mixture", MIXTURE_STD, epsilon=level, distractor=distractor) for level, _ in levels]
+    episodes = run_jobs(jobs, specs, workers, f"{task} {distractor} {dataset} data", progress)
     for i, ep in enumerate(episodes):
         ep.episode_id = i
-    bc = train_reference(episodes, scale, 0, progress)
-    ev = evaluate_policy(bc, task, 50, 1, workers, scale.max_episode_steps)
-    row = {"task": task, "distractor": distractor, "epsilon": level, "level_from": source,
-           "data_success": float(np.mean([ep.succeeded for ep in episodes])), "bc_success": ev.success_rate,
-           "bc_ci95": list(ev.ci95), "seconds": time.perf_counter() - clock}
-    print(f"{task:>16} {distractor:>9} eps {level:.3f}: data {row['data_success']:.1%}, BC {row['bc_success']:.1%} "
-          f"({row['seconds']:.0f} s)", flush=True)
-    return row
+    collect_s = time.perf_counter() - clock
+    rows = []
+    for size in sizes:
+        clock = time.perf_counter()
+        data = episodes[:size]
+        by_seed = []
+        for seed in bc_seeds:
+            bc = train_reference(data, dataclasses.replace(scale, episodes=size), seed, progress)
+            by_seed.append(evaluate_policy(bc, task, 50, 1, workers, scale.max_episode_steps))
+        row = {"task": task, "distractor": distractor, "dataset": dataset, "episodes": size, "epsilon": levels[-1][0],
+               "epsilons": [lv for lv, _ in levels], "level_from": levels[-1][1],
+               "data_success": float(np.mean([ep.succeeded for ep in data])),
+               "bc_seeds": list(bc_seeds), "bc_success_by_seed": [ev.success_rate for ev in by_seed],
+               "bc_success": float(np.mean([ev.success_rate for ev in by_seed])), "bc_ci95": list(by_seed[0].ci95),
+               "seconds": time.perf_counter() - clock + collect_s * size / n}
+        print(f"{task:>16} {distractor:>9} {dataset:>13} {size:4d} episodes, eps {row['epsilons']}: data {row['data_success']:.1%}, "
+              f"BC {row['bc_success']:.1%} (seeds: {', '.join(f'{v:.0%}' for v in row['bc_success_by_seed'])}; {row['seconds']:.0f} s)",
+              flush=True)
+        rows.append(row)
+    return rows
+
+
+OLD_ROW_DEFAULTS = {"dataset": "homogeneous", "episodes": 400, "bc_seeds": [0]}
+"""What rows written before these fields existed measured (the file's one-time ``episodes`` and ``bc_seed``)."""
+
+
+def row_key(row: dict) -> tuple:
+    """What a row measures: task, family, dataset and size."""
+    return row["task"], row["distractor"], row["dataset"], row["episodes"]
 
 
 def main() -> None:
@@ -90,22 +130,39 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(ROWS), choices=list(ROWS))
+    parser.add_argument("--distractors", nargs="+", default=None, choices=["uniform", "reverse", "mislocate"],
+                        help="only these of each task's families (default: all of ROWS)")
+    parser.add_argument("--datasets", nargs="+", default=["homogeneous"], choices=["homogeneous", "heterogeneous"])
+    parser.add_argument("--episodes", nargs="+", type=int, default=None, help="dataset sizes (default: the paper scale's)")
+    parser.add_argument("--bc-seeds", nargs="+", type=int, default=[0], help="BC training seeds, one clone each")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args()
-    rows = [measure(task, d, args.workers, progress=False) for task in args.tasks for d in ROWS[task]]
+    if args.episodes and min(args.episodes) < 1:
+        parser.error("--episodes must be at least 1")
+    rows = [row for task in args.tasks for d in ROWS[task] if args.distractors is None or d in args.distractors for dataset in args.datasets
+            for row in measure(task, d, args.workers, False, dataset, tuple(args.episodes or ()) or None, tuple(args.bc_seeds))]
     if args.out:
-        command = f"python -m labcore.benchmarks.behaviour_families --tasks {' '.join(args.tasks)} --out {args.out}"
+        command = f"python -m labcore.benchmarks.behaviour_families --tasks {' '.join(args.tasks)}"
+        if args.distractors:
+            command += f" --distractors {' '.join(args.distractors)}"
+        if args.datasets != ["homogeneous"]:
+            command += f" --datasets {' '.join(args.datasets)}"
+        if args.episodes:
+            command += f" --episodes {' '.join(map(str, args.episodes))}"
+        if args.bc_seeds != [0]:
+            command += f" --bc-seeds {' '.join(map(str, args.bc_seeds))}"
+        command += f" --out {args.out}"
         commands = [command]
-        if Path(args.out).is_file() and set(args.tasks) != set(ROWS):
-            # measuring some tasks again keeps the other tasks' rows, and the commands that made them
+        if Path(args.out).is_file():
+            # a row measured again replaces its earlier self; the other rows stay, with the commands that made them
             old = json.loads(Path(args.out).read_text())
-            rows = [r for r in old["rows"] if r["task"] not in args.tasks] + rows
+            measured = {row_key(r) for r in rows}
+            rows = [OLD_ROW_DEFAULTS | r for r in old["rows"] if row_key(OLD_ROW_DEFAULTS | r) not in measured] + rows
             commands = old.get("commands", [old.get("command")]) + commands
         order = {task: k for k, task in enumerate(ROWS)}
-        rows.sort(key=lambda r: (order[r["task"]], ROWS[r["task"]].index(r["distractor"])))
-        write_json_atomic(args.out, {"rows": rows, "episodes": 400, "bc_seed": 0, "evaluation": "50 goals of evaluation seed 0",
-                                     "commands": commands})
+        rows.sort(key=lambda r: (order[r["task"]], ROWS[r["task"]].index(r["distractor"]), r["dataset"] != "homogeneous", r["episodes"]))
+        write_json_atomic(args.out, {"rows": rows, "evaluation": "50 goals of evaluation seed 0", "commands": commands})
         print(f"wrote {args.out}")
 
 

@@ -116,7 +116,11 @@ def _add_geom(node, geom: VisualGeom) -> None:
 
 
 def add_model(vis, model, root: str = "scene", groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[str]:
-    """Every visual geom of ``model`` (geom ``groups`` shown) under ``root/bodies/<body>/<geom>``; returns the body names."""
+    """Every visual geom of ``model`` (geom ``groups`` shown) under ``root/bodies/<body>/<geom>``; returns the body names.
+
+    Sites are left out here, unlike in the Rerun scenes: a Meshcat page animates several episodes back to back in one
+    static scene, and a site fixed in the world but moved at each reset (Meta-World's goal) would show one episode's
+    target for all of them."""
     names = body_names(model)
     for geom in visual_geoms(model, groups):
         _add_geom(vis[root]["bodies"][names[geom.body_id]][geom.name], geom)

@@ -1,4 +1,4 @@
-"""What MuJoCo draws, as plain arrays: the visual geoms of a model and the body poses of a rollout.
+"""What MuJoCo draws, as plain arrays: the visual geoms and sites of a model and the body poses of a rollout.
 
 Both viewers of the lab (:mod:`labcore.viz.rerun_scene`, :mod:`labcore.viz.meshcat_scene`)
 start from these arrays, so they show the same scene.
@@ -14,6 +14,9 @@ independent reference:
   geom's explicit rgba beats its material's: looking at ``mat_rgba`` alone
   gets such geoms wrong.) Textures are not carried over; a textured floor
   shows its material colour.
+
+Sites (markers such as Meta-World's goal) follow the same rules with MuJoCo's
+site groups, which the default ``mjvOption`` shows for the same groups 0, 1, 2.
 
 A geom's pose is stored relative to its body (``geom_pos``, ``geom_quat``), so
 a rollout only needs the bodies' world poses per step (``xpos``, ``xquat``).
@@ -38,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
+"""MuJoCo's default geom and site rgba: one left at it takes its material's colour."""
 VISIBLE_GROUPS = (0, 1, 2)
 """Geom groups the default ``mjvOption`` draws (``geomgroup = 1 1 1 0 0 0``)."""
 
@@ -194,6 +198,52 @@ def visual_geoms(model, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[Visual
             geom.size = np.array([s if s > 0 else extent for s in geom.size[:2]] + [0.0])
         out.append(geom)
     return out
+
+
+SITE_TYPES = ("sphere", "capsule", "ellipsoid", "cylinder", "box")
+"""Site types MuJoCo draws (a site is one of these primitives)."""
+
+
+def site_colour(model, site_id: int) -> np.ndarray:
+    """The colour MuJoCo's renderer gives site ``site_id``: explicit rgba, else the material's, ``[4]``."""
+    rgba = np.asarray(model.site_rgba[site_id], dtype=np.float32)
+    material = int(model.site_matid[site_id])
+    if material >= 0 and np.allclose(rgba, DEFAULT_RGBA):
+        return np.asarray(model.mat_rgba[material], dtype=np.float32).copy()
+    return rgba.copy()
+
+
+def visual_sites(model, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[VisualGeom]:
+    """Every site the renderer draws when it shows site ``groups`` (visible group, alpha above 0), as :class:`VisualGeom` s
+    named ``site_<name>``.
+
+    Sites are where many tasks keep what a person must see to judge the
+    behaviour: Meta-World's ``goal`` (reach's target, moved at every reset
+    through ``model.site_pos``) is a site, not a geom, so a scene of geoms alone
+    hides the target. The pose is read from the model as it stands, so log a
+    scene after the episode's reset.
+    """
+    import mujoco
+
+    out, seen = [], set()
+    for i in range(model.nsite):
+        if int(model.site_group[i]) not in groups or float(site_colour(model, i)[3]) <= 0.0:
+            continue
+        kind = mujoco.mjtGeom(int(model.site_type[i])).name.removeprefix("mjGEOM_").lower()
+        if kind not in SITE_TYPES:
+            raise NotImplementedError(f"site {i} has type {kind!r}; the lab's viewers draw sites of types {', '.join(SITE_TYPES)}.")
+        name = "site_" + safe_name(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) or "", str(i))
+        if name in seen:
+            name = f"{name}_{i}"
+        seen.add(name)
+        out.append(VisualGeom(i, name, int(model.site_bodyid[i]), kind, np.array(model.site_size[i], dtype=np.float64),
+                              site_colour(model, i), np.array(model.site_pos[i]), np.array(model.site_quat[i])))
+    return out
+
+
+def scene_parts(model, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[VisualGeom]:
+    """What the viewers draw: :func:`visual_geoms` then :func:`visual_sites`, both with ``groups`` shown."""
+    return visual_geoms(model, groups) + visual_sites(model, groups)
 
 
 def end_effector_body(model) -> int:

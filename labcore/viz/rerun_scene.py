@@ -30,7 +30,7 @@ from typing import Iterator, Mapping, Sequence
 import numpy as np
 
 from labcore.viz.mujoco_geometry import (VISIBLE_GROUPS, BodyTrajectory, VisualGeom, body_names, end_effector_body, quat_wxyz_to_xyzw,
-                                         visual_geoms)
+                                         scene_parts)
 
 GEOMETRY_COMPONENTS = ("Boxes3D:half_sizes", "Ellipsoids3D:half_sizes", "Capsules3D:lengths", "Cylinders3D:lengths", "Mesh3D:vertex_positions")
 """Columns that mark an entity as a geom's shape (used when reading a recording back)."""
@@ -141,10 +141,11 @@ def _shape(geom: VisualGeom):
 
 
 def log_model(recording, model, prefix: str, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[str]:
-    """Log every visual geom of ``model`` (geom ``groups`` shown) under ``prefix/bodies`` (static); returns the body names used."""
+    """Log every visual geom and site of ``model`` (``groups`` shown) under ``prefix/bodies`` (static); returns the body names
+    used. Log it after the episode's reset: sites such as Meta-World's goal move there."""
     rr = _rr()
     names = body_names(model)
-    for geom in visual_geoms(model, groups):
+    for geom in scene_parts(model, groups):
         path = f"{prefix}/bodies/{names[geom.body_id]}/{geom.name}"
         recording.log(path, rr.Transform3D(translation=geom.pos, quaternion=quat_wxyz_to_xyzw(geom.quat)), static=True)
         recording.log(path, _shape(geom), static=True)
@@ -221,6 +222,16 @@ def log_step_series(recording, prefix: str, steps: Sequence[int], series: Mappin
                 log_series(recording, f"{prefix}/{name}/{j}", steps, values[:, j], times)
 
 
+def log_clock(recording, path: str, steps: Sequence[int], times: Sequence[float], total: int) -> None:
+    """A text at ``path`` that reads "step t of ``total``, s seconds" at every step: what a person judging a segment can
+    see of time without any plot (the teacher panel shows no reward)."""
+    rr = _rr()
+    steps, times = np.asarray(steps, dtype=np.int64), np.asarray(times, dtype=np.float64)
+    start = times[0] if len(times) else 0.0
+    text = [f"step {int(t)} of {total}, {s - start:.2f} s" for t, s in zip(steps, times)]
+    recording.send_columns(path, indexes=_indexes(steps, times), columns=rr.TextDocument.columns(text=text))
+
+
 SERIES_PLOTS = {
     "actions": ["$origin/action/**", "$origin/abs_action_mean"],
     "reward and success": ["$origin/reward", "$origin/success"],
@@ -251,13 +262,15 @@ def scene_view(scene: str, name: str, eye: tuple[np.ndarray, np.ndarray] | None 
 
 
 def side_by_side_blueprint(scenes: Sequence[str], series: Sequence[str] = (), names: Sequence[str] | None = None,
-                           eye: tuple[np.ndarray, np.ndarray] | None = None):
+                           eye: tuple[np.ndarray, np.ndarray] | None = None, clock: str | None = None):
     """3D views of ``scenes`` in a row (framed by ``eye`` when given), each rollout's plots (:func:`series_plots` of the
-    ``series`` prefixes) below."""
+    ``series`` prefixes) below. ``clock``: the entity of a :func:`log_clock` text, shown in a strip above the scenes."""
     import rerun.blueprint as rrb
 
     names = list(names or scenes)
     views = rrb.Horizontal(*[scene_view(s, n, eye) for s, n in zip(scenes, names)])
+    if clock is not None:
+        views = rrb.Vertical(rrb.TextDocumentView(origin=clock, name="step and time"), views, row_shares=[1, 8])
     if not series:
         return rrb.Blueprint(views, collapse_panels=True)
     plots = rrb.Horizontal(*[series_plots(s, n) for s, n in zip(series, names)])
