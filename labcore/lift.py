@@ -94,14 +94,16 @@ LABEL_STUDY_SCALES = {
     "lab": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=100, segments_per_episode=6, bc_epochs=30, steps=500, eval_every=250,
                                   curve_goals=10, eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_offset_only", "ppl_deterministic"),
                                   contrast_tasks=(), segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE, max_episode_steps=LIFT_STEPS),
-    "paper": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=400, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500,
+    "paper": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=200, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500,
                                     curve_goals=25, eval_seeds=2, seeds=5, contrast_tasks=(), segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE,
                                     max_episode_steps=LIFT_STEPS),
 }
 """Notebook 04's study (:mod:`labcore.policy_label_study`: regret labels from the scripted controller's value by exact
 state restore, the bounded behaviour policies of ``BEHAVIOUR_FAMILIES["Lift"]``, the same trainer, methods and
 ablations) at Lift's sizes: segments of ``LIFT_SEGMENT`` steps on a ``LIFT_STRIDE``-step grid of the 100-step episodes,
-five training seeds in the paper profile. Its cells are ``ppl-lift`` in the sweep runner, under :data:`LABEL_CELL_DIR`."""
+five training seeds in the paper profile, 200 episodes per dataset (Meta-World's 400 put Lift's clone at the ceiling:
+``policy_label_study.BEHAVIOUR_FAMILIES`` gives the measurements). Its cells are ``ppl-lift`` in the sweep runner, under
+:data:`LABEL_CELL_DIR`."""
 LABEL_CELL_DIR = RESULTS_DIR / "ppl_lift"
 """Where the Lift study's cell files live (``<profile>/`` below it), beside notebook 04's ``ppl_study``."""
 

@@ -85,21 +85,21 @@ RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
 BEHAVIOUR_FAMILIES: dict[str, str] = {
     "bin-picking-v3": "mixture", "door-open-v3": "mixture",
     "button-press-v3": "mislocate", "drawer-open-v3": "mislocate", "plate-slide-v3": "mislocate", "sweep-into-v3": "mislocate",
-    LIFT_TASK: "mislocate",
+    LIFT_TASK: "mixture",
 }
 """Behaviour family of each task (see :mod:`labcore.calibration`). With uniform random mistakes BC recovered the expert
 on button pressing, drawer opening and plate sliding (100% on the homogeneous data), and on sweeping CPL and PPL fell
 below their BC start (the cells kept in ``assets/results/ppl_study/paper-uniform-mixture/``); those four get biased
 mistakes. Door opening's clone stays near the ceiling under every family measured
 (``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data.
-Lift's family is not settled yet. Label-free BC from 400 episodes (30 epochs, two training seeds, 50 evaluation
-episodes each): with uniform mistakes it succeeded on 84% and 88% (homogeneous data, 56% successful), at the study's
-``BC_CEILING``, and on 70% and 86% (heterogeneous, 43%); with the cube mislocated by Meta-World's 10 cm it succeeded
-on none (homogeneous, 45%; heterogeneous, 30%): the clone inherits a bias of about ``eps * 10 cm``, more than the
-gripper's margin. A smaller mislocation for Lift (``MISLOCATION_BY_TASK``) is the next thing to calibrate and measure
-before Lift's data cells are run. (These numbers come from a first probe of the same stages; ``python -m
-labcore.benchmarks.behaviour_families --tasks Lift --out assets/results/behaviour_families.json`` measures the
-homogeneous rows into the committed file.)"""
+On Lift the uniform mistakes leave room at the study's size: from the first
+200 episodes BC succeeded on 22%, 30% and 98% of the evaluation episodes for training seeds 0-2 (homogeneous data, 56%
+successful) and on 58%, 0% and 28% (heterogeneous, 43%), against 84-88% and 70-86% from 400 episodes, at the
+``BC_CEILING``; so Lift's study collects 200 episodes per dataset (``labcore.lift.LABEL_STUDY_SCALES``). The mislocated
+cube (10 cm, as on Meta-World) left every clone at 0%: its mean action is biased by about ``eps * 10 cm`` and the
+clone, fitted to that mean, never closes the gripper around the cube, while the noisy data sometimes do. (The rows, per
+seed: ``python -m labcore.benchmarks.behaviour_families --tasks Lift --distractors uniform --datasets homogeneous
+heterogeneous --episodes 200 400 --bc-seeds 0 1 2 --out assets/results/behaviour_families.json``.)"""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""
