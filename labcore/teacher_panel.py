@@ -250,6 +250,22 @@ def train_on_answers(method: str, actor, episodes, pairs: SegmentPairs, record: 
     return trained
 
 
+def answers_loss(method: str, actor, episodes, pairs: SegmentPairs, record: dict, config) -> float:
+    """The mean loss of ``method`` (:func:`labcore.online_ppl.online_pair_loss`) of ``actor`` on the answered queries of a
+    labels ``record`` about ``pairs`` of ``episodes``: what :func:`train_on_answers` lowers (``nan`` with no answer)."""
+    import torch
+
+    from labcore.online import segments_of_pairs
+    from labcore.online_ppl import online_pair_loss, pair_batch
+
+    keep, y = labels_of(record)
+    if not len(keep):
+        return float("nan")
+    store, index = segments_of_pairs(episodes, pairs, squashed_gaussian_labels=True)
+    with torch.no_grad():
+        return float(online_pair_loss(method, actor, pair_batch(store, index[keep, 0], index[keep, 1], y), config))
+
+
 def click_for(panel: TeacherPanel, teacher: Teacher, rng: np.random.Generator, inverted: bool = False) -> str:
     """Let a scripted teacher press the button for the panel's current query (headless runs and tests); returns the button.
     ``inverted``: press the other side (a teacher who has the task backwards; ties and skips unchanged)."""

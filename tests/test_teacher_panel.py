@@ -231,3 +231,28 @@ def test_a_policy_trained_on_inverted_answers_ends_worse_than_on_good_ones(tmp_p
         final[inverted] = evaluate_actor(envs, trained, 10, seed).mean_return
     start = evaluate_actor(envs, actor, 10, seed).mean_return
     assert final[True] < start < final[False], (start, final)
+
+
+def test_training_on_answers_lowers_their_loss_and_ignores_unanswered_records(tmp_path):
+    import torch
+
+    from labcore.online_ppl import OnlinePreferenceConfig
+    from labcore.sac import SquashedGaussianActor
+    from labcore.teacher_panel import answers_loss, new_labels_record, same_start_pairs, train_on_answers
+
+    cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, batch_size=8, hidden=(16,))
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(39, 4, cfg.hidden, cfg.log_std_bounds)
+    episodes = reach_twins(actor, starts=3, steps=20, seed=0)
+    pairs = same_start_pairs(episodes, np.arange(6) // 2, 6, 10, np.random.default_rng(0))
+    record = scripted_labels(Teacher(), "oracle", "metaworld/reach-v3", pairs, np.random.default_rng(0))
+    for method in ("ppl", "cpl"):
+        trained = train_on_answers(method, actor, episodes, pairs, record, 50, cfg, 0)
+        assert answers_loss(method, trained, episodes, pairs, record, cfg) < answers_loss(method, actor, episodes, pairs, record, cfg)
+    empty = new_labels_record("metaworld/reach-v3", pairs, "nobody")
+    untouched = train_on_answers("ppl", actor, episodes, pairs, empty, 50, cfg, 0)
+    assert all(torch.equal(a, b) for a, b in zip(actor.parameters(), untouched.parameters())) and untouched is not actor
+    assert np.isnan(answers_loss("ppl", actor, episodes, pairs, empty, cfg))
+    other = same_start_pairs(episodes, np.arange(6) // 2, 6, 10, np.random.default_rng(5))
+    with pytest.raises(ValueError, match="other queries"):
+        train_on_answers("ppl", actor, episodes, other, record, 5, cfg, 0)
