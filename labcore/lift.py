@@ -101,8 +101,8 @@ LABEL_STUDY_SCALES = {
 """Notebook 04's study (:mod:`labcore.policy_label_study`: regret labels from the scripted controller's value by exact
 state restore, the bounded behaviour policies of ``BEHAVIOUR_FAMILIES["Lift"]``, the same trainer, methods and
 ablations) at Lift's sizes: segments of ``LIFT_SEGMENT`` steps on a ``LIFT_STRIDE``-step grid of the 100-step episodes,
-five training seeds in the paper profile, 200 episodes per dataset (Meta-World's 400 put Lift's clone at the ceiling:
-``policy_label_study.BEHAVIOUR_FAMILIES`` gives the measurements). Its cells are ``ppl-lift`` in the sweep runner, under
+five training seeds in the paper profile, 200 episodes per dataset (with Meta-World's 400, BC on the heterogeneous
+data averaged 85% over three training seeds, at the ceiling: ``policy_label_study.BEHAVIOUR_FAMILIES`` gives the rows). Its cells are ``ppl-lift`` in the sweep runner, under
 :data:`LABEL_CELL_DIR`."""
 LABEL_CELL_DIR = RESULTS_DIR / "ppl_lift"
 """Where the Lift study's cell files live (``<profile>/`` below it), beside notebook 04's ``ppl_study``."""

@@ -92,14 +92,16 @@ on button pressing, drawer opening and plate sliding (100% on the homogeneous da
 below their BC start (the cells kept in ``assets/results/ppl_study/paper-uniform-mixture/``); those four get biased
 mistakes. Door opening's clone stays near the ceiling under every family measured
 (``assets/results/behaviour_families.json``), so it keeps the first; drawer opening's too on its homogeneous data.
-On Lift the uniform mistakes leave room at the study's size: from the first
-200 episodes BC succeeded on 22%, 30% and 98% of the evaluation episodes for training seeds 0-2 (homogeneous data, 56%
-successful) and on 58%, 0% and 28% (heterogeneous, 43%), against 84-88% and 70-86% from 400 episodes, at the
-``BC_CEILING``; so Lift's study collects 200 episodes per dataset (``labcore.lift.LABEL_STUDY_SCALES``). The mislocated
-cube (10 cm, as on Meta-World) left every clone at 0%: its mean action is biased by about ``eps * 10 cm`` and the
-clone, fitted to that mean, never closes the gripper around the cube, while the noisy data sometimes do. (The rows, per
-seed: ``python -m labcore.benchmarks.behaviour_families --tasks Lift --distractors uniform --datasets homogeneous
-heterogeneous --episodes 200 400 --bc-seeds 0 1 2 --out assets/results/behaviour_families.json``.)"""
+On Lift the uniform mistakes leave room at the study's size, and a clone's success depends on its
+training seed as much as on the data: from the first 200 episodes BC succeeded on 22%, 30% and 98% of the 50
+evaluation episodes for training seeds 0-2 (homogeneous data, 56% successful; mean 50%) and on 58%, 0% and 28%
+(heterogeneous, 43%; mean 29%); from 400 episodes on 84%, 88%, 20% (mean 64%) and 70%, 86%, 100% (mean 85%, at the
+``BC_CEILING``). So Lift's study collects 200 episodes per dataset (``labcore.lift.LABEL_STUDY_SCALES``). The
+``mislocate`` family is not used on Lift: its mean action is biased by about ``eps * |MISLOCATION|``, the clone fitted
+to that mean rests beside the cube instead of around it, and a first probe at 10 cm found no success from any clone
+(its rows: ``--distractors mislocate``). The rows above: ``python -m labcore.benchmarks.behaviour_families --tasks Lift
+--distractors uniform --datasets homogeneous heterogeneous --episodes 200 400 --bc-seeds 0 1 2 --out
+assets/results/behaviour_families.json``."""
 CELL_DIR = RESULTS_DIR / "ppl_study"
 PROTOCOL_VERSION = 1
 """Bumped whenever a change makes earlier cell files incomparable."""
