@@ -102,18 +102,41 @@ def measure(task: str, distractor: str, workers: int | None, progress: bool, dat
         by_seed = []
         for seed in bc_seeds:
             bc = train_reference(data, dataclasses.replace(scale, episodes=size), seed, progress)
-            by_seed.append(evaluate_policy(bc, task, 50, 1, workers, scale.max_episode_steps))
+            by_seed.append(evaluate_policy(bc, task, EVAL_EPISODES, 1, workers, scale.max_episode_steps))
         row = {"task": task, "distractor": distractor, "dataset": dataset, "episodes": size, "epsilon": levels[-1][0],
                "epsilons": [lv for lv, _ in levels], "level_from": levels[-1][1],
                "data_success": float(np.mean([ep.succeeded for ep in data])),
-               "bc_seeds": list(bc_seeds), "bc_success_by_seed": [ev.success_rate for ev in by_seed],
-               "bc_success": float(np.mean([ev.success_rate for ev in by_seed])), "bc_ci95": list(by_seed[0].ci95),
+               "bc_seeds": list(bc_seeds), "bc_success_by_seed": [ev.success_rate for ev in by_seed], "bc_episodes_per_seed": EVAL_EPISODES,
                "seconds": time.perf_counter() - clock + collect_s * size / n}
+        row = with_intervals(row)
         print(f"{task:>16} {distractor:>9} {dataset:>13} {size:4d} episodes, eps {row['epsilons']}: data {row['data_success']:.1%}, "
               f"BC {row['bc_success']:.1%} (seeds: {', '.join(f'{v:.0%}' for v in row['bc_success_by_seed'])}; {row['seconds']:.0f} s)",
               flush=True)
         rows.append(row)
     return rows
+
+
+EVAL_EPISODES = 50
+"""Evaluation episodes per clone (the 50 goals of evaluation seed 0)."""
+
+
+def with_intervals(row: dict) -> dict:
+    """``row`` with its summary fields derived from the per-seed successes: ``bc_success``, the mean over seeds (each
+    seed has the same episodes, so also the pooled rate); ``bc_ci95``, the Wilson interval of the pooled episodes (the
+    one interval a single seed has); and, with two seeds or more, ``bc_seed_ci95``, the t-interval over seeds, the one
+    to read when a clone's outcome depends on its seed."""
+    import numpy as np
+
+    from labcore.policy_label_study import seed_interval
+    from labcore.rollouts import wilson_interval
+
+    rates, n = row["bc_success_by_seed"], row["bc_episodes_per_seed"]
+    out = dict(row, bc_success=float(np.mean(rates)),
+               bc_ci95=list(wilson_interval(int(round(sum(rates) * n)), n * len(rates))))
+    if len(rates) > 1:
+        _, lo, hi = seed_interval(rates)
+        out["bc_seed_ci95"] = [lo, hi]
+    return out
 
 
 OLD_ROW_DEFAULTS = {"dataset": "homogeneous", "episodes": 400, "bc_seeds": [0]}
