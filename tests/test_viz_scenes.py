@@ -18,23 +18,24 @@ from labcore.viz.mujoco_geometry import body_names, geom_colour, quat_wxyz_to_xy
 ENVS = ["metaworld/bin-picking-v3", "metaworld/peg-insert-side-v3", "dmc/point_mass-easy", "robosuite/Lift"]
 
 
-def renderer_geoms(model, data, groups=(0, 1, 2)):
-    """(geom id -> rgba) of the geoms MuJoCo's renderer puts in a scene (default options, geom ``groups`` shown)."""
+def renderer_objects(model, data, groups=(0, 1, 2), objtype=mujoco.mjtObj.mjOBJ_GEOM):
+    """(object id -> rgba) of the geoms (or sites) MuJoCo's renderer puts in a scene with ``groups`` shown (default
+    options otherwise), less those it draws fully transparent (Robosuite parks its marker sites at alpha -1)."""
     scene = mujoco.MjvScene(model, maxgeom=10_000)
     option = mujoco.MjvOption()
-    option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
+    shown = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
+    option.geomgroup[:] = shown
+    option.sitegroup[:] = shown
     mujoco.mjv_updateScene(model, data, option, mujoco.MjvPerturb(), mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
-    return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == mujoco.mjtObj.mjOBJ_GEOM}
+    return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == objtype and g.rgba[3] > 0}
+
+
+def renderer_geoms(model, data, groups=(0, 1, 2)):
+    return renderer_objects(model, data, groups, mujoco.mjtObj.mjOBJ_GEOM)
 
 
 def renderer_sites(model, data, groups=(0, 1, 2)):
-    """(site id -> rgba) of the sites MuJoCo's renderer puts in a scene with site ``groups`` shown, less those it draws fully
-    transparent (Robosuite parks its marker sites at alpha -1)."""
-    scene = mujoco.MjvScene(model, maxgeom=10_000)
-    option = mujoco.MjvOption()
-    option.sitegroup[:] = [1 if g in groups else 0 for g in range(len(option.sitegroup))]
-    mujoco.mjv_updateScene(model, data, option, mujoco.MjvPerturb(), mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
-    return {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom] if g.objtype == mujoco.mjtObj.mjOBJ_SITE and g.rgba[3] > 0}
+    return renderer_objects(model, data, groups, mujoco.mjtObj.mjOBJ_SITE)
 
 
 def test_sites_follow_the_renderer_on_a_hand_made_model():

@@ -137,13 +137,17 @@ def body_names(model) -> list[str]:
     return names
 
 
-def geom_colour(model, geom_id: int) -> np.ndarray:
-    """The colour MuJoCo's renderer gives geom ``geom_id``: explicit rgba, else the material's, ``[4]``."""
-    rgba = np.asarray(model.geom_rgba[geom_id], dtype=np.float32)
-    material = int(model.geom_matid[geom_id])
+def _renderer_colour(model, rgba, material: int) -> np.ndarray:
+    """An explicit ``rgba`` unless it is MuJoCo's default and a ``material`` is set, then the material's."""
+    rgba = np.asarray(rgba, dtype=np.float32)
     if material >= 0 and np.allclose(rgba, DEFAULT_RGBA):
         return np.asarray(model.mat_rgba[material], dtype=np.float32).copy()
     return rgba.copy()
+
+
+def geom_colour(model, geom_id: int) -> np.ndarray:
+    """The colour MuJoCo's renderer gives geom ``geom_id``: explicit rgba, else the material's, ``[4]``."""
+    return _renderer_colour(model, model.geom_rgba[geom_id], int(model.geom_matid[geom_id]))
 
 
 def is_visual(model, geom_id: int, groups: tuple[int, ...] = VISIBLE_GROUPS) -> bool:
@@ -206,11 +210,7 @@ SITE_TYPES = ("sphere", "capsule", "ellipsoid", "cylinder", "box")
 
 def site_colour(model, site_id: int) -> np.ndarray:
     """The colour MuJoCo's renderer gives site ``site_id``: explicit rgba, else the material's, ``[4]``."""
-    rgba = np.asarray(model.site_rgba[site_id], dtype=np.float32)
-    material = int(model.site_matid[site_id])
-    if material >= 0 and np.allclose(rgba, DEFAULT_RGBA):
-        return np.asarray(model.mat_rgba[material], dtype=np.float32).copy()
-    return rgba.copy()
+    return _renderer_colour(model, model.site_rgba[site_id], int(model.site_matid[site_id]))
 
 
 def visual_sites(model, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[VisualGeom]:
