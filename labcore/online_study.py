@@ -12,7 +12,9 @@ notebook's logger, and from each sweep cell into its own recording.
 :func:`summarise` turns finished runs into the
 numbers the notebook asserts and the result file keeps: each method's final
 success pooled over seeds and evaluation episodes with a Wilson 95% interval,
-its final true return over seeds, and PPL - PEBBLE with Newcombe's interval.
+its final true return over seeds, and PPL - PEBBLE with Newcombe's interval; beside them, with the training seed as
+the unit (:func:`seed_level`), the final success and the area under the success curve per seed with t intervals
+over seeds, and PPL minus PEBBLE (and CPL) in both with Welch's interval over seeds.
 
 Costs measured on the 2-core machine (``labcore.benchmarks.online_speed``
 measures them again and prints the ratio): a SAC update dominates PEBBLE (one
@@ -33,6 +35,7 @@ from labcore.online import OnlineRun
 from labcore.pebble import PebbleConfig, run_pebble
 from labcore.rollouts import difference_interval, wilson_interval
 from labcore.sac import SACConfig
+from labcore.seed_stats import area_under_curve, seed_change, seed_interval
 
 METHODS = ("pebble", "ppl", "cpl")
 
@@ -193,7 +196,8 @@ def summarise(runs: list) -> dict:
     """``{task: {"methods": {method: entry}, "comparisons": {...}}}`` from runs (:class:`OnlineRun` s or their
     :meth:`~OnlineRun.to_dict` records, e.g. sweep cells). Each entry: the seeds, their curves, the final
     evaluation's success pooled over seeds and episodes (``success_rate`` with its Wilson ``ci95``), the mean final and
-    starting true return over seeds, wall seconds and queries per seed. Comparisons: ``ppl_minus_pebble`` and
+    starting true return over seeds, wall seconds, queries and distinct queries (``None`` where a run did not count
+    them) per seed, and :func:`seed_level`'s per-seed numbers and intervals. Comparisons: ``ppl_minus_pebble`` and
     ``ppl_minus_cpl`` in final success, ``(difference, low, high)`` with Newcombe's 95% interval."""
     out: dict = {}
     for run in sorted((r if isinstance(r, dict) else r.to_dict() for r in runs), key=lambda r: (r["env_id"], r["method"], r["seed"])):
@@ -204,6 +208,7 @@ def summarise(runs: list) -> dict:
         entry["final_successes"].extend(bool(x) for x in run["final_successes"])
         entry["wall_s"].append(run["wall_s"])
         entry["queries"].append(run["queries"])
+        entry.setdefault("distinct_queries", []).append((run.get("notes") or {}).get("distinct_queries"))
     for task in out.values():
         for entry in task["methods"].values():
             k, n = int(np.sum(entry["final_successes"])), len(entry["final_successes"])
@@ -211,10 +216,27 @@ def summarise(runs: list) -> dict:
             entry["ci95"] = wilson_interval(k, n)
             entry["final_return_mean"] = float(np.mean([c["mean_return"][-1] for c in entry["curves"]]))
             entry["start_return_mean"] = float(np.mean([c["mean_return"][0] for c in entry["curves"]]))
+            entry.update(seed_level(entry["curves"]))
         methods = task["methods"]
         for other in ("pebble", "cpl"):
             if "ppl" in methods and other in methods:
                 task["comparisons"][f"ppl_minus_{other}"] = difference_interval(methods["ppl"], methods[other])
+                for what in ("final_success", "auc"):
+                    task["comparisons"][f"ppl_minus_{other}_{what}_over_seeds"] = list(
+                        seed_change(methods[other][f"{what}_by_seed"], methods["ppl"][f"{what}_by_seed"]))
+    return out
+
+
+def seed_level(curves: list[dict]) -> dict:
+    """What one method's runs show with the training seed as the unit: per seed the final success and the normalised
+    area under its success curve (:func:`labcore.seed_stats.area_under_curve` over environment steps), each with the
+    t interval of its mean over seeds (clipped to [0, 1]; ``None`` with one seed)."""
+    out = {"final_success_by_seed": [float(c["success"][-1]) for c in curves],
+           "auc_by_seed": [area_under_curve(c["env_steps"], c["success"]) for c in curves]}
+    for what in ("final_success", "auc"):
+        mean, lo, hi = seed_interval(out[f"{what}_by_seed"])
+        out[f"{what}_seed_mean"] = mean
+        out[f"{what}_seed_ci95"] = [max(0.0, lo), min(1.0, hi)] if np.isfinite(lo) else None
     return out
 
 

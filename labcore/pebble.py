@@ -226,6 +226,20 @@ class PebbleConfig:
             raise ValueError(f"query_pool_episodes must be >= 0 (0: every episode); got {self.query_pool_episodes}.")
 
 
+BPREF_METAWORLD_SAC = SACConfig(hidden=(256, 256, 256), batch_size=512, actor_lr=3e-4, critic_lr=3e-4, alpha_lr=1e-4,
+                                orthogonal_init=True)
+"""SAC as B-Pref's Meta-World scripts run it (``scripts/<task>/<budget>/<teacher>/run_PEBBLE.sh``: ``hidden_depth=3``,
+``hidden_dim=256``, ``batch_size=512``, actor and critic lr ``3e-4``; the temperature's lr stays at ``agent/sac.yaml``'s
+``1e-4``; ``utils.weight_init`` is orthogonal)."""
+
+BPREF_METAWORLD = PebbleConfig(max_episode_steps=500, seed_steps=1000, unsup_steps=9000, interact_every=5000, queries_per_session=50,
+                               reward_epochs=10, query_pool_episodes=100, sac=BPREF_METAWORLD_SAC)
+"""PEBBLE with every setting of B-Pref's Meta-World scripts that the lab's defaults (``train_PEBBLE.yaml``) do not
+already have: episodes of Meta-World's own ``max_path_length`` (500), ``num_unsup_steps=9000``, ``num_interact=5000``,
+``reward_batch=50``, ``reward_update=10``, queries from the reward model's last 100 episodes (``max_size=100``), and
+:data:`BPREF_METAWORLD_SAC`. The step and feedback budgets (``total_steps``, ``max_feedback``) are the study's."""
+
+
 def query_pool(episode_bounds: list[tuple[int, int]], episodes: int) -> list[tuple[int, int]]:
     """The finished episodes queries are drawn from: the last ``episodes`` of them (a FIFO), or all when 0."""
     return list(episode_bounds[-episodes:]) if episodes > 0 else list(episode_bounds)
@@ -259,6 +273,7 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
     episode_bounds: list[tuple[int, int]] = []
     eval_envs = GoalEnvironments(env_id, config.max_episode_steps)
     feedback, first_session, since_session, episode, updates, accuracy = 0, True, 0, 0, 0, float("nan")
+    asked: set = set()  # the (start, start) pairs asked, unordered: the distinct queries
     learning_start = config.seed_steps + config.unsup_steps
 
     def feedback_session() -> None:
@@ -270,6 +285,7 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
         if many > n:
             score = disagreement(ensemble, buffer.obs[window[:, 0]], buffer.actions[window[:, 0]], buffer.obs[window[:, 1]], buffer.actions[window[:, 1]])
             window = window[np.argsort(-score, kind="stable")[:n]]
+        asked.update((int(min(a, b)), int(max(a, b))) for a, b in window[:, :, 0])
         y, answered = teacher.label(buffer.true_reward[window].astype(np.float64), rng)
         window, y = window[answered], y[answered]
         data.extend(buffer.obs[window[:, 0]], buffer.actions[window[:, 0]], buffer.obs[window[:, 1]], buffer.actions[window[:, 1]], y)
@@ -329,4 +345,4 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
         if progress is not None:
             progress.update(1)
     return OnlineRun("pebble", env_id, seed, asdict(config), curve, feedback, round(time.perf_counter() - started, 1), updates,
-                     {"reward_accuracy": accuracy, "answered": len(data)}, final, agent.actor)
+                     {"reward_accuracy": accuracy, "answered": len(data), "distinct_queries": len(asked)}, final, agent.actor)

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
@@ -61,6 +60,7 @@ from labcore.policies import LIFT_TASK, mislocation_for
 from labcore.profiles import PROFILES
 from labcore.rollouts import PolicySpec, collection_jobs, difference_interval, evaluate, run_jobs, wilson_interval  # noqa: F401 - difference_interval: notebook 04 reads it from here
 from labcore.segment_data import action_quality, grid_segments, label_agreement, regret_scores
+from labcore.seed_stats import seed_bootstrap_interval, seed_change, seed_interval, seed_summary  # noqa: F401 - the study's interval helpers, read from here by notebook 04 and its tests
 from labcore.segment_training import KL_OF_METHOD, METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
 from labcore.training import EpisodeTensors
 
@@ -607,42 +607,6 @@ def merge_cells(profile: str, scale: StudyScale, tasks=None, cell_dir: Path = CE
             "cells_planned": len(cells), "cells_done": len(cells) - len(missing), "missing_cells": missing, "tasks": results}
 
 
-def seed_interval(values, confidence: float = 0.95) -> tuple[float, float, float]:
-    """``(mean, low, high)`` over training seeds: Student's t interval of the mean of per-seed values ``[n]``.
-
-    The unit of evidence is the training seed: a cell's 100 evaluation episodes share one policy, whose success is
-    often all or nothing, so the episodes are not independent draws. With one seed the interval is ``(-inf, inf)``.
-    """
-    from scipy import stats
-
-    x = np.asarray(values, float)
-    if x.ndim != 1 or len(x) == 0 or not np.all(np.isfinite(x)):
-        raise ValueError(f"need a non-empty list of finite per-seed values; got {values!r}.")
-    mean = float(x.mean())
-    if len(x) < 2:
-        return mean, -math.inf, math.inf
-    half = float(stats.t.ppf(0.5 + confidence / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
-    return mean, mean - half, mean + half
-
-
-def seed_bootstrap_interval(values, confidence: float = 0.95, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap of the mean over training seeds (resampling seeds, not episodes)."""
-    x = np.asarray(values, float)
-    rng = np.random.default_rng([seed, len(x)])
-    means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(-1)
-    lo, hi = np.quantile(means, [0.5 - confidence / 2, 0.5 + confidence / 2])
-    return float(lo), float(hi)
-
-
-def seed_summary(rates) -> dict:
-    """Per-seed success rates -> ``seed_mean``, ``seed_ci95`` (t, clipped to [0, 1]; ``None`` with one seed),
-    ``seed_bootstrap_ci95`` and ``seeds``."""
-    mean, lo, hi = seed_interval(rates)
-    finite = math.isfinite(lo)
-    return {"seed_mean": mean, "seeds": len(rates), "seed_ci95": [max(0.0, lo), min(1.0, hi)] if finite else None,
-            "seed_bootstrap_ci95": list(seed_bootstrap_interval(rates)) if finite else None}
-
-
 def _rates_by_seed(entry: dict) -> dict[int, float]:
     return {int(r["seed"]): float(r["success_rate"]) for r in entry["per_seed"]}
 
@@ -661,24 +625,6 @@ def seed_difference(a: dict, b: dict) -> tuple[float, float, float, int]:
         raise ValueError("the two entries share no training seed.")
     mean, lo, hi = seed_interval(diffs)
     return mean, lo, hi, len(diffs)
-
-
-def seed_change(first: list[float], second: list[float], confidence: float = 0.95) -> tuple[float, float, float]:
-    """``(mean, low, high)`` of ``mean(second) - mean(first)`` for two independent sets of per-seed values (Welch's t),
-    e.g. the per-seed PPL - CPL differences on homogeneous and on heterogeneous data."""
-    from scipy import stats
-
-    x, y = np.asarray(first, float), np.asarray(second, float)
-    d = float(y.mean() - x.mean())
-    if len(x) < 2 or len(y) < 2:
-        return d, -math.inf, math.inf
-    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
-    se = math.sqrt(vx + vy)
-    if se == 0:
-        return d, d, d
-    dof = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
-    half = float(stats.t.ppf(0.5 + confidence / 2, dof) * se)
-    return d, d - half, d + half
 
 
 BC_CEILING = 0.85

@@ -533,3 +533,23 @@ def test_the_online_learning_benchmarks_verdict_by_hand():
     assert parse_overrides(["kl=exact", "replay_window=300", "lookahead=50"]) == {"kl": "exact", "replay_window": 300, "lookahead": 50}
     with pytest.raises(ValueError, match="field=value"):
         parse_overrides(["kl"])
+
+
+def test_pebble_speed_phase_rates_from_hand_made_time_stamps():
+    from labcore.benchmarks.pebble_speed import phase_rates
+
+    # 2 random steps of 0.1 s, 3 unsupervised steps of 0.5 s, 4 learned-reward steps of 1 s
+    stamps = np.cumsum([0.0, 0.1, 0.1, 0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0])
+    rates = phase_rates(list(stamps), seed_steps=2, unsup_steps=3)
+    assert rates == pytest.approx({"random": 10.0, "unsupervised": 2.0, "learned_reward": 1.0})
+    assert set(phase_rates(list(stamps), seed_steps=2, unsup_steps=0)) == {"random", "learned_reward"}, "an empty phase has no rate"
+
+
+def test_bpref_metaworld_settings_are_the_scripts_values():
+    """B-Pref's ``scripts/<task>/<budget>/oracle/run_PEBBLE.sh`` flags, read by hand (see ``BPREF_METAWORLD``'s docstring)."""
+    from labcore.pebble import BPREF_METAWORLD
+
+    c = BPREF_METAWORLD
+    assert (c.max_episode_steps, c.seed_steps, c.unsup_steps, c.interact_every, c.queries_per_session, c.reward_epochs) == (500, 1000, 9000, 5000, 50, 10)
+    assert (c.query_pool_episodes, c.ensemble_size, c.large_batch, c.segment, c.reset_updates, c.reward_lr) == (100, 3, 10, 50, 100, 3e-4)
+    assert (c.sac.hidden, c.sac.batch_size, c.sac.actor_lr, c.sac.critic_lr, c.sac.alpha_lr, c.sac.orthogonal_init) == ((256, 256, 256), 512, 3e-4, 3e-4, 1e-4, True)

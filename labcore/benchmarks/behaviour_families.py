@@ -127,7 +127,7 @@ def with_intervals(row: dict) -> dict:
     to read when a clone's outcome depends on its seed."""
     import numpy as np
 
-    from labcore.policy_label_study import seed_interval
+    from labcore.seed_stats import seed_interval
     from labcore.rollouts import wilson_interval
 
     rates, n = row["bc_success_by_seed"], row["bc_episodes_per_seed"]

@@ -86,7 +86,9 @@ def main() -> None:
         print(f"online {args.method.upper()} on {args.task}, seed {seed}: {config.total_steps} steps, {config.max_feedback} queries", flush=True)
         run = run_online_preferences(args.method, args.task, config, TEACHERS["oracle"], seed)
         rows.append({"seed": seed, "start_return": run.curve.mean_return[0], "final_return": run.curve.mean_return[-1],
-                     "final_success": run.curve.success[-1], "queries": run.queries, "updates": run.updates,
+                     "final_success": run.curve.success[-1], "queries": run.queries,
+                     "distinct_queries": run.notes.get("distinct_queries"), "updates": run.updates,
+                     "env_steps": run.curve.env_steps, "returns": run.curve.mean_return,
                      "seconds": time.perf_counter() - clock})
         print(f"  return {rows[-1]['start_return']:.0f} -> {rows[-1]['final_return']:.0f}, success {rows[-1]['final_success']:.0%} "
               f"({rows[-1]['seconds']:.0f} s)", flush=True)
