@@ -1,6 +1,6 @@
 """labcore: the small library behind the preference-learning lab notebooks.
 
-Each module has one job; the README's architecture table lists them and the
+Each module has one job; labcore/README.md's architecture table lists them and the
 direction of their dependencies. In short: ``profiles`` (the ``LAB_PROFILE``
 switch) and ``toy`` (exact tabular MaxEnt RL, notebook 01) stand alone;
 ``envs`` -> ``policies`` -> ``rollouts`` -> ``datasets`` / ``labels`` hold the

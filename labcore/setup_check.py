@@ -32,6 +32,32 @@ def pinned_versions(path=None) -> dict[str, str]:
     return pins
 
 
+NOTEBOOK_DIR = REPO_ROOT / "notebooks"
+
+
+def recorded_minutes(notebook) -> float:
+    """How long the committed run of a lesson took, in minutes: from the first code cell's start to the last one's end,
+    as Jupyter recorded them in the notebook itself (``metadata.execution`` of each cell). ``notebook`` is a path or a
+    lesson number such as ``"01"``. The one source of every "how long" the lab states about a lesson."""
+    import json
+    from datetime import datetime
+    from pathlib import Path
+
+    path = Path(notebook)
+    if not path.suffix:
+        found = sorted(NOTEBOOK_DIR.glob(f"{notebook}_*.ipynb"))
+        if len(found) != 1:
+            raise FileNotFoundError(f"no single lesson {notebook!r} in {NOTEBOOK_DIR} (found {[f.name for f in found]}); pass its number, e.g. '01'.")
+        path = found[0]
+    stamps = [c.get("metadata", {}).get("execution", {}) for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
+    stamps = [s for s in stamps if "iopub.execute_input" in s and "shell.execute_reply" in s]
+    if not stamps:
+        raise ValueError(f"{path.name} has no recorded execution times: execute it with nbconvert (which records them) and commit it.")
+    def at(text: str) -> datetime:
+        return datetime.fromisoformat(text.replace("Z", "+00:00"))
+    return (at(stamps[-1]["shell.execute_reply"]) - at(stamps[0]["iopub.execute_input"])).total_seconds() / 60
+
+
 @dataclass
 class EnvironmentReport:
     """What :func:`check_environment` found."""
