@@ -34,3 +34,19 @@ def test_the_lift_study_runs_through_the_sweep_runner_with_its_labels_estimator_
     capsys.readouterr()
     again = study.run_study("smoke", **kwargs)
     assert "0 to run now" in capsys.readouterr().out and again["tasks"] == merged["tasks"]
+
+
+def test_every_committed_lift_cell_is_current_and_names_its_estimator_and_family():
+    """The Lift study's committed cells (``assets/results/ppl_lift/paper``) all count as done under today's protocol,
+    and each method cell says which KL estimator and behaviour family made it."""
+    from labcore.lift import LABEL_CELL_DIR, LABEL_STUDY_SCALES
+
+    merged = study.merge_cells("paper", LABEL_STUDY_SCALES["paper"], cell_dir=LABEL_CELL_DIR, experiment="ppl-lift")
+    done = {f"Lift__{d}__{m}__seed{r['seed']}.json" for d, cell in merged.get("tasks", {}).get("Lift", {}).items()
+            for m, entry in cell["methods"].items() for r in entry["per_seed"]}
+    files = {p.name for p in (LABEL_CELL_DIR / "paper").glob("*.json")}
+    assert files and files == done, f"stale or unplanned cell files: {sorted(files ^ done)[:5]}"
+    for name in files:
+        record = json.loads((LABEL_CELL_DIR / "paper" / name).read_text())
+        if record["method"] != "bc":
+            assert record["kl_estimator"] == study.KL_OF_METHOD.get(record["method"]) and record["behaviour_family"] == study.behaviour_family("Lift")
