@@ -35,7 +35,7 @@ from labcore.online import OnlineRun
 from labcore.pebble import PebbleConfig, run_pebble
 from labcore.rollouts import difference_interval, wilson_interval
 from labcore.sac import SACConfig
-from labcore.seed_stats import area_under_curve, seed_change, seed_interval
+from labcore.seed_stats import area_under_curve, seed_change, seed_summary
 
 METHODS = ("pebble", "ppl", "cpl")
 
@@ -234,9 +234,8 @@ def seed_level(curves: list[dict]) -> dict:
     out = {"final_success_by_seed": [float(c["success"][-1]) for c in curves],
            "auc_by_seed": [area_under_curve(c["env_steps"], c["success"]) for c in curves]}
     for what in ("final_success", "auc"):
-        mean, lo, hi = seed_interval(out[f"{what}_by_seed"])
-        out[f"{what}_seed_mean"] = mean
-        out[f"{what}_seed_ci95"] = [max(0.0, lo), min(1.0, hi)] if np.isfinite(lo) else None
+        summary = seed_summary(out[f"{what}_by_seed"])
+        out[f"{what}_seed_mean"], out[f"{what}_seed_ci95"] = summary["seed_mean"], summary["seed_ci95"]
     return out
 
 

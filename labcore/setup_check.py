@@ -9,11 +9,14 @@ pin is only reported (the lab may still work, but its numbers were made with the
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
 from dataclasses import dataclass, field
+from datetime import datetime
 from importlib import metadata
+from pathlib import Path
 
 from labcore.paths import REPO_ROOT
 from labcore.profiles import current_profile
@@ -39,10 +42,6 @@ def recorded_minutes(notebook) -> float:
     """How long the committed run of a lesson took, in minutes: from the first code cell's start to the last one's end,
     as Jupyter recorded them in the notebook itself (``metadata.execution`` of each cell). ``notebook`` is a path or a
     lesson number such as ``"01"``. The one source of every "how long" the lab states about a lesson."""
-    import json
-    from datetime import datetime
-    from pathlib import Path
-
     path = Path(notebook)
     if not path.suffix:
         found = sorted(NOTEBOOK_DIR.glob(f"{notebook}_*.ipynb"))
@@ -55,6 +54,7 @@ def recorded_minutes(notebook) -> float:
         raise ValueError(f"{path.name} has no recorded execution times: execute it with nbconvert (which records them) and commit it.")
     def at(text: str) -> datetime:
         return datetime.fromisoformat(text.replace("Z", "+00:00"))
+
     return (at(stamps[-1]["shell.execute_reply"]) - at(stamps[0]["iopub.execute_input"])).total_seconds() / 60
 
 
