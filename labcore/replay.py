@@ -78,18 +78,19 @@ def streamed_rollout(recording, model, scene: str, series_prefix: str, env, poli
     """
     from labcore.viz import rerun_scene as rs
 
-    started, first_time = time.monotonic(), None
+    started, first_time = None, None
 
     def on_pose(step: int, sim_time: float, xpos: np.ndarray, xquat: np.ndarray) -> None:
-        nonlocal first_time
+        nonlocal started, first_time
         if step == 0:  # after the episode's reset, which moves sites such as Meta-World's goal
             rs.log_model(recording, model, scene, visual_geom_groups(job.env.env_id))
         rs.log_pose(recording, model, scene, step, sim_time, xpos, xquat)
-        rs.push_live(recording)
-        first_time = sim_time if first_time is None else first_time
+        if first_time is None:  # the clock starts at the first state shown, so the reset's own time is not counted
+            started, first_time = time.monotonic(), sim_time
         lag = pace * (sim_time - first_time) - (time.monotonic() - started)
-        if lag > 0:
+        if lag > 0:  # wait before showing the state, so that state t appears at its simulated time
             time.sleep(lag)
+        rs.push_live(recording)
 
     rollout = rollout_with_poses(env, policy, job, on_pose)
     recording.reset_time()  # what is logged next (another scene's static geometry) belongs to no step
