@@ -262,10 +262,15 @@ class LearningCurve:
     success: list[float] = field(default_factory=list)
     mean_return: list[float] = field(default_factory=list)
     wall_s: list[float] = field(default_factory=list)
+    distinct_queries: list[int] = field(default_factory=list)
+    """Distinct pairs asked so far at each evaluation (a pair asked twice counts once; empty in records made before it
+    was counted)."""
 
-    def add(self, env_steps: int, queries: int, evaluation: Evaluation, wall_s: float) -> None:
+    def add(self, env_steps: int, queries: int, evaluation: Evaluation, wall_s: float, distinct_queries: int | None = None) -> None:
         self.env_steps.append(int(env_steps))
         self.queries.append(int(queries))
+        if distinct_queries is not None:
+            self.distinct_queries.append(int(distinct_queries))
         self.success.append(evaluation.success)
         self.mean_return.append(evaluation.mean_return)
         self.wall_s.append(round(float(wall_s), 2))

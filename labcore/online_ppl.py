@@ -252,7 +252,7 @@ def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceCon
     store, curve = SegmentStore(config.segment), LearningCurve()
     pairs, labels = [], []
     evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
-    curve.add(0, 0, evaluation, time.perf_counter() - started)
+    curve.add(0, 0, evaluation, time.perf_counter() - started, distinct_queries=0)
     steps, episode, feedback, updates, round_index, next_eval = 0, 0, 0, 0, 0, config.eval_every
     asked: set = set()  # unordered pairs asked so far (distinct_queries)
     while steps < config.total_steps:
@@ -287,7 +287,7 @@ def run_online_preferences(method: str, env_id: str, config: OnlinePreferenceCon
         round_index += 1
         if steps >= next_eval or steps >= config.total_steps:
             evaluation = evaluate_actor(eval_envs, actor, config.eval_episodes, seed)
-            curve.add(steps, feedback, evaluation, time.perf_counter() - started)
+            curve.add(steps, feedback, evaluation, time.perf_counter() - started, distinct_queries=len(asked))
             while next_eval <= steps:
                 next_eval += config.eval_every
             if on_evaluation is not None:

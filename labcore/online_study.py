@@ -32,12 +32,18 @@ import numpy as np
 from labcore.labels import Teacher
 from labcore.online_ppl import OnlinePreferenceConfig, run_online_preferences
 from labcore.online import OnlineRun
-from labcore.pebble import PebbleConfig, run_pebble
+from labcore.pebble import BPREF_METAWORLD, PebbleConfig, run_pebble
 from labcore.rollouts import difference_interval, wilson_interval
 from labcore.sac import SACConfig
 from labcore.seed_stats import area_under_curve, seed_change, seed_summary
 
 METHODS = ("pebble", "ppl", "cpl")
+
+UPDATES_PER_STEP = 200 / 1500
+"""Online PPL / CPL's gradient steps per environment step in ``paper``: the ``lab`` profile's 200 per round of 1,500
+steps. Measured in ``lab`` (exact KL, 200-pair window, ``labcore.benchmarks.online_learns``, files in
+``assets/results/online_learns``): 0.5 per step rose less on each of seeds 0-2 (+66, +186, +294 against +115, +282,
++372) at 2.7 times the time; more passes over a short window fit the last pairs, not the task."""
 
 
 @dataclass(frozen=True)
@@ -45,10 +51,17 @@ class OnlineScale:
     """One profile of the online study.
 
     ``lab`` (one task, three seeds, 12,000 steps and 500 queries per run: PEBBLE asks 50 per session in ten sessions,
-    online PPL / CPL 63 per round in eight rounds of 1,500 steps, the last round the 59 left; ``paper``: 40 sessions of 50, and 15 per round over 134 rounds) narrows PEBBLE's reward networks to 128
-    units and stops each reward fit after 50 passes (B-Pref: 256 and 200), since on two cores the reward fits would
-    otherwise take most of the notebook's time; the SAC learning rates are 3e-4 (B-Pref: 1e-4) in ``lab`` and
-    ``paper`` alike, so that the short runs learn. ``paper`` keeps B-Pref's reward sizes.
+    online PPL / CPL 63 per round in eight rounds of 1,500 steps, the last round the 59 left) narrows PEBBLE's reward
+    networks to 128 units and stops each reward fit after 50 passes (B-Pref: 256 and 200), since on two cores the
+    reward fits would otherwise take most of the notebook's time; the SAC learning rates are 3e-4 (B-Pref's
+    ``agent/sac.yaml``: 1e-4), so that the short runs learn.
+
+    ``paper`` runs PEBBLE as B-Pref's Meta-World scripts do (:data:`labcore.pebble.BPREF_METAWORLD`: episodes of 500
+    steps, dm_control's own 1,000 for point mass) and online PPL / CPL with the choices measured in the ``lab``
+    profile (``labcore.benchmarks.online_learns``): the closed-form KL of the stored label, a replay window of the last
+    200 answered pairs, :data:`UPDATES_PER_STEP`, distinct twin queries, every twin group of a round asked (50 per round of ten 500-step
+    episodes, 100 with 1,000-step episodes), so that both budgets run out together. The study's first protocol is
+    :data:`PAPER_RECONSTRUCTION`.
     """
 
     tasks: tuple[str, ...]
@@ -61,14 +74,39 @@ class OnlineScale:
     """Online PPL / CPL's run (``total_steps`` and ``max_feedback`` are overwritten by PEBBLE's)."""
     methods: tuple[str, ...] = METHODS
     """Which methods run."""
+    episode_steps: tuple[tuple[str, int], ...] = ()
+    """``(env_id, steps)``: the episode length of a task whose length is not ``pebble.max_episode_steps``, for every
+    method (a task's own time limit: dm_control's 1,000 steps beside Meta-World's 500)."""
+    queries_per_round: tuple[tuple[str, int], ...] = ()
+    """``(env_id, queries)``: online PPL / CPL's queries per round on a task where it is not ``online.queries_per_round``
+    (longer episodes make fewer, longer rounds, each with more twin groups)."""
 
-    def config_for(self, method: str):
+    def config_for(self, method: str, task: str | None = None):
+        """The run config of ``method`` on ``task`` (``None``: a task without its own episode length)."""
+        length = dict(self.episode_steps).get(task, self.pebble.max_episode_steps)
+        pebble = self.pebble if length == self.pebble.max_episode_steps else dataclasses.replace(self.pebble, max_episode_steps=length)
         if method == "pebble":
-            return self.pebble
-        return dataclasses.replace(self.online, total_steps=self.pebble.total_steps, max_feedback=self.pebble.max_feedback,
-                                   max_episode_steps=self.pebble.max_episode_steps, eval_every=self.pebble.eval_every,
-                                   eval_episodes=self.pebble.eval_episodes, segment=self.pebble.segment)
+            return pebble
+        return dataclasses.replace(self.online, total_steps=pebble.total_steps, max_feedback=pebble.max_feedback,
+                                   max_episode_steps=length, eval_every=pebble.eval_every, eval_episodes=pebble.eval_episodes,
+                                   segment=pebble.segment,
+                                   queries_per_round=dict(self.queries_per_round).get(task, self.online.queries_per_round))
 
+
+PAPER_RECONSTRUCTION = OnlineScale(
+    tasks=("metaworld/reach-v3", "metaworld/drawer-close-v3", "dmc/point_mass-easy"), seeds=(0, 1, 2),
+    pebble=PebbleConfig(total_steps=200_000, max_episode_steps=150, seed_steps=1000, unsup_steps=9000, interact_every=4750,
+                        max_feedback=2000, queries_per_session=50, eval_every=10_000, eval_episodes=20,
+                        sac=SACConfig(hidden=(256, 256), batch_size=256, actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4)),
+    online=OnlinePreferenceConfig(episodes_per_round=10, queries_per_round=15, updates_per_round=200))
+"""The ``paper`` profile's first protocol, the lab's own reconstruction before B-Pref's settings: 150-step episodes,
+SAC 2x256 with batch 256, queries from every episode since step 0 and up to 200 reward passes for PEBBLE; for online
+PPL / CPL 15 twin queries per round drawn with replacement, every answered pair replayed, 200 updates per round and
+the one-sample KL. Its five committed cells (``assets/results/online_study``, merged in ``online_paper.json``) stay
+readable and current under this name."""
+
+EARLIER_SCALES = {"paper-reconstruction": PAPER_RECONSTRUCTION}
+"""Protocols the study ran before, by name: their committed cells stay current (``cells(name)``, ``merge(name, ...)``)."""
 
 ONLINE_SCALES = {
     "smoke": OnlineScale(
@@ -85,11 +123,22 @@ ONLINE_SCALES = {
         online=OnlinePreferenceConfig(episodes_per_round=10, queries_per_round=63, updates_per_round=200)),
     "paper": OnlineScale(
         tasks=("metaworld/reach-v3", "metaworld/drawer-close-v3", "dmc/point_mass-easy"), seeds=(0, 1, 2),
-        pebble=PebbleConfig(total_steps=200_000, max_episode_steps=150, seed_steps=1000, unsup_steps=9000, interact_every=4750,
-                            max_feedback=2000, queries_per_session=50, eval_every=10_000, eval_episodes=20,
-                            sac=SACConfig(hidden=(256, 256), batch_size=256, actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4)),
-        online=OnlinePreferenceConfig(episodes_per_round=10, queries_per_round=15, updates_per_round=200)),
+        # B-Pref's num_interact is 5000; 4750 fits the 40 sessions of 50 queries (2,000) into 200,000 steps after the
+        # 10,000 random and unsupervised ones (B-Pref's own Meta-World runs are 1M steps long, so its budget runs out anyway)
+        pebble=dataclasses.replace(BPREF_METAWORLD, total_steps=200_000, max_feedback=2000, interact_every=4750, eval_every=10_000,
+                                   eval_episodes=20),
+        online=OnlinePreferenceConfig(max_episode_steps=500, episodes_per_round=10, queries_per_round=50, updates_per_step=UPDATES_PER_STEP,
+                                      kl="exact", lookahead=1, replay_window=200, distinct_queries=True),
+        episode_steps=(("dmc/point_mass-easy", 1000),), queries_per_round=(("dmc/point_mass-easy", 100),)),
 }
+
+
+def online_scale(name: str) -> OnlineScale:
+    """The scale of a profile (``ONLINE_SCALES``) or of an earlier protocol (``EARLIER_SCALES``), by name."""
+    scales = {**ONLINE_SCALES, **EARLIER_SCALES}
+    if name not in scales:
+        raise ValueError(f"the online study has no scale {name!r}; its scales: {', '.join(scales)}.")
+    return scales[name]
 
 
 @dataclass(frozen=True)
@@ -105,7 +154,7 @@ class OnlineJob:
 
 def jobs_for(scale: OnlineScale, teacher: Teacher = Teacher()) -> list[OnlineJob]:
     """Every (task, method, seed) of ``scale``."""
-    return [OnlineJob(m, t, s, scale.config_for(m), teacher) for t in scale.tasks for m in scale.methods for s in scale.seeds]
+    return [OnlineJob(m, t, s, scale.config_for(m, t), teacher) for t in scale.tasks for m in scale.methods for s in scale.seeds]
 
 
 def run_online_job(job: OnlineJob, progress=None, on_evaluation=None) -> OnlineRun:
@@ -198,7 +247,10 @@ def summarise(runs: list) -> dict:
     evaluation's success pooled over seeds and episodes (``success_rate`` with its Wilson ``ci95``), the mean final and
     starting true return over seeds, wall seconds, queries and distinct queries (``None`` where a run did not count
     them) per seed, and :func:`seed_level`'s per-seed numbers and intervals. Comparisons: ``ppl_minus_pebble`` and
-    ``ppl_minus_cpl`` in final success, ``(difference, low, high)`` with Newcombe's 95% interval."""
+    ``ppl_minus_cpl`` in final success, ``(difference, low, high)`` with Newcombe's 95% interval, and over seeds (Welch)
+    in final success, area under the curve and, where every curve counts its distinct queries, the success at equal
+    distinct feedback (``equal_distinct_queries``: the fewest distinct pairs any run of the task asked;
+    :func:`success_at_distinct`)."""
     out: dict = {}
     for run in sorted((r if isinstance(r, dict) else r.to_dict() for r in runs), key=lambda r: (r["env_id"], r["method"], r["seed"])):
         methods = out.setdefault(run["env_id"], {"methods": {}, "comparisons": {}})["methods"]
@@ -218,13 +270,33 @@ def summarise(runs: list) -> dict:
             entry["start_return_mean"] = float(np.mean([c["mean_return"][0] for c in entry["curves"]]))
             entry.update(seed_level(entry["curves"]))
         methods = task["methods"]
+        curves = [c for entry in methods.values() for c in entry["curves"]]
+        counted = all(c.get("distinct_queries") for c in curves)
+        if counted:  # every method judged on the feedback the one with the fewest distinct answers had
+            task["equal_distinct_queries"] = min(c["distinct_queries"][-1] for c in curves)
+            for entry in methods.values():
+                entry["success_at_equal_distinct_by_seed"] = [success_at_distinct(c, task["equal_distinct_queries"]) for c in entry["curves"]]
         for other in ("pebble", "cpl"):
             if "ppl" in methods and other in methods:
                 task["comparisons"][f"ppl_minus_{other}"] = difference_interval(methods["ppl"], methods[other])
-                for what in ("final_success", "auc"):
+                for what in ("final_success", "auc") + (("success_at_equal_distinct",) if counted else ()):
                     task["comparisons"][f"ppl_minus_{other}_{what}_over_seeds"] = list(
                         seed_change(methods[other][f"{what}_by_seed"], methods["ppl"][f"{what}_by_seed"]))
     return out
+
+
+def success_at_distinct(curve: dict, queries: int) -> float:
+    """The success of the last evaluation of ``curve`` (a :meth:`LearningCurve.to_dict`) made when at most ``queries``
+    distinct pairs had been asked: what the run reached on that much distinct feedback. A run asks its queries between
+    evaluations, so the point is the one before its count passed ``queries``."""
+    counts = curve.get("distinct_queries") or []
+    if len(counts) != len(curve["success"]):
+        raise ValueError("this curve does not count distinct queries at each evaluation (a record made before they were "
+                         "counted); run the cell again to compare at equal distinct feedback.")
+    within = [i for i, q in enumerate(counts) if q <= queries]
+    if not within:
+        raise ValueError(f"the run had asked more than {queries} distinct pairs by its first evaluation.")
+    return float(curve["success"][within[-1]])
 
 
 def seed_level(curves: list[dict]) -> dict:
@@ -317,11 +389,11 @@ def online_cell(config: dict, context) -> dict:
 
 
 def cells(profile: str, teacher: Teacher = Teacher()) -> list:
-    """The study of ``profile`` as sweep cells, one per (task, method, seed)."""
+    """The study of ``profile`` (or of an earlier protocol, :data:`EARLIER_SCALES`) as sweep cells, one per (task, method, seed)."""
     from labcore.sweep import Cell
 
     return [Cell(f"{j.env_id}/{j.method}/seed{j.seed}", "labcore.online_study:online_cell", _config_record(j), artefacts=True)
-            for j in jobs_for(ONLINE_SCALES[profile], teacher)]
+            for j in jobs_for(online_scale(profile), teacher)]
 
 
 def select_cells(all_cells: list, tasks=None, methods=None, seeds=None) -> list:

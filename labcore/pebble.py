@@ -295,7 +295,7 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
             buffer.relabel(ensemble.mean_reward)
 
     start = evaluate_actor(eval_envs, agent.actor, config.eval_episodes, seed)
-    curve.add(0, 0, start, time.perf_counter() - started)
+    curve.add(0, 0, start, time.perf_counter() - started, distinct_queries=0)
     final = start.successes
     obs = envs.reset(**training_env_kwargs(env_id, 0), seed=episode_seed(seed, "train", 0))
     episode_start, episode_step = 0, 0
@@ -339,7 +339,7 @@ def run_pebble(env_id: str, config: PebbleConfig, teacher: Teacher, seed: int, p
         if (step + 1) % config.eval_every == 0:
             evaluation = evaluate_actor(eval_envs, agent.actor, config.eval_episodes, seed)
             final = evaluation.successes
-            curve.add(step + 1, feedback, evaluation, time.perf_counter() - started)
+            curve.add(step + 1, feedback, evaluation, time.perf_counter() - started, distinct_queries=len(asked))
             if on_evaluation is not None:
                 on_evaluation(curve)
         if progress is not None:

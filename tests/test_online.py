@@ -285,6 +285,7 @@ def test_an_online_run_with_the_new_choices_counts_distinct_queries_and_updates_
                                  distinct_queries=True, replay_window=6, lookahead=10)
     run = run_online_preferences("ppl", "dmc/point_mass-easy", cfg, Teacher(), seed=5)
     assert run.queries == 8 and run.notes["distinct_queries"] == 8  # two rounds of 2 x 40 steps, 4 distinct twin queries each
+    assert run.curve.distinct_queries == [0, 8], "the curve counts the distinct pairs asked by each evaluation"
     assert run.updates == 2 * 4, "0.05 updates per step of a round's 80 steps"
 
 
@@ -349,6 +350,8 @@ def test_pebble_run_is_reproducible_and_spends_its_budget():
     runs = [run_pebble("dmc/point_mass-easy", TINY_PEBBLE, Teacher(), seed=3) for _ in range(2)]
     assert runs[0].curve.to_dict() | {"wall_s": 0} == runs[1].curve.to_dict() | {"wall_s": 0}
     assert runs[0].queries == 30 and runs[0].curve.env_steps == [0, 130, 260]
+    distinct = runs[0].curve.distinct_queries
+    assert len(distinct) == 3 and distinct[0] == 0 and distinct == sorted(distinct) and distinct[-1] == runs[0].notes["distinct_queries"] <= 30
     # as B-Pref: one update per step after the random phase except at steps seed_steps and seed_steps + unsup_steps,
     # plus the reset updates at the second of those
     assert runs[0].updates == (260 - 60 - 2) + 5
@@ -514,7 +517,7 @@ def test_every_committed_online_cell_is_current_after_config_fields_were_added()
     from labcore.paths import RESULTS_DIR
     from labcore.sweep import Sweep
 
-    grid = cells("paper")
+    grid = cells("paper-reconstruction")  # the five cells of the study's first protocol
     sweep = Sweep(grid, RESULTS_DIR / "online_study")
     committed = {p.name for p in Path(RESULTS_DIR / "online_study" / "cells").glob("*.json")}
     current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
@@ -553,3 +556,51 @@ def test_bpref_metaworld_settings_are_the_scripts_values():
     assert (c.max_episode_steps, c.seed_steps, c.unsup_steps, c.interact_every, c.queries_per_session, c.reward_epochs) == (500, 1000, 9000, 5000, 50, 10)
     assert (c.query_pool_episodes, c.ensemble_size, c.large_batch, c.segment, c.reset_updates, c.reward_lr) == (100, 3, 10, 50, 100, 3e-4)
     assert (c.sac.hidden, c.sac.batch_size, c.sac.actor_lr, c.sac.critic_lr, c.sac.alpha_lr, c.sac.orthogonal_init) == ((256, 256, 256), 512, 3e-4, 3e-4, 1e-4, True)
+
+
+def test_the_paper_scale_runs_pebble_as_bpref_and_spends_both_budgets_on_every_task():
+    from labcore.online import twin_groups_per_round
+    from labcore.online_study import EARLIER_SCALES, ONLINE_SCALES, cells, jobs_for, online_scale
+    from labcore.pebble import BPREF_METAWORLD
+
+    scale = ONLINE_SCALES["paper"]
+    jobs = jobs_for(scale)
+    assert len(jobs) == 27 and len({(j.method, j.env_id, j.seed) for j in jobs}) == 27
+    for job in jobs:
+        c = job.config
+        length = 1000 if job.env_id.startswith("dmc/") else 500   # each task's own time limit
+        assert c.max_episode_steps == length and (c.total_steps, c.max_feedback) == (200_000, 2000)
+        if job.method == "pebble":
+            assert (c.sac, c.query_pool_episodes, c.reward_epochs, c.unsup_steps) == (BPREF_METAWORLD.sac, 100, 10, 9000)
+            sessions = 1 + (c.total_steps - 1 - c.seed_steps - c.unsup_steps) // c.interact_every
+            assert sessions * c.queries_per_session == c.max_feedback, "PEBBLE's sessions spend exactly the budget"
+        else:
+            round_steps = c.episodes_per_round * length
+            assert c.total_steps % round_steps == 0 and c.total_steps // round_steps * c.queries_per_round == c.max_feedback
+            assert c.queries_per_round == twin_groups_per_round(c.episodes_per_round, length, c.segment), "every twin group asked once"
+            assert c.distinct_queries and c.kl == "exact" and c.replay_window == 200 and c.updates_per_step > 0
+    assert online_scale("paper-reconstruction") is EARLIER_SCALES["paper-reconstruction"]
+    assert {c.key for c in cells("paper-reconstruction")} == {c.key for c in cells("paper")}, "the same grid, other configs"
+    earlier = {c.key: c.config for c in cells("paper-reconstruction")}
+    assert all(c.config != earlier[c.key] for c in cells("paper")), "no new cell can be mistaken for a committed earlier one"
+    with pytest.raises(ValueError, match="no scale 'paper-2'"):
+        online_scale("paper-2")
+
+
+def test_success_at_equal_distinct_feedback_by_hand():
+    from labcore.online_study import success_at_distinct, summarise
+
+    curve = {"env_steps": [0, 10, 20, 30], "queries": [0, 40, 80, 120], "distinct_queries": [0, 40, 80, 100],
+             "success": [0.0, 0.2, 0.5, 0.9], "mean_return": [0.0] * 4, "wall_s": [0.0] * 4}
+    assert success_at_distinct(curve, 100) == 0.9 and success_at_distinct(curve, 99) == 0.5 and success_at_distinct(curve, 80) == 0.5
+    with pytest.raises(ValueError, match="does not count distinct queries"):
+        success_at_distinct({**curve, "distinct_queries": []}, 50)
+    ppl = [_record("ppl", s, [True]) | {"curve": curve} for s in (0, 1)]
+    fewer = dict(curve, distinct_queries=[0, 30, 60, 80], success=[0.0, 0.1, 0.3, 0.4])  # repeats: 80 distinct of 120
+    pebble = [_record("pebble", s, [False]) | {"curve": fewer} for s in (0, 1)]
+    task = summarise(ppl + pebble)["metaworld/reach-v3"]
+    assert task["equal_distinct_queries"] == 80
+    assert task["methods"]["ppl"]["success_at_equal_distinct_by_seed"] == [0.5, 0.5]   # PPL's point at 80 distinct, not its last
+    assert task["methods"]["pebble"]["success_at_equal_distinct_by_seed"] == [0.4, 0.4]
+    assert task["comparisons"]["ppl_minus_pebble_success_at_equal_distinct_over_seeds"][0] == pytest.approx(0.1)
+    assert "equal_distinct_queries" not in summarise([_record("ppl", 0, [True]), _record("pebble", 0, [False])])["metaworld/reach-v3"]
