@@ -299,6 +299,49 @@ def success_at_distinct(curve: dict, queries: int) -> float:
     return float(curve["success"][within[-1]])
 
 
+MEASURES = ("final_success", "auc", "success_at_equal_distinct")
+"""What :func:`claims` compares: the final success, the area under the success curve, the success at equal distinct feedback."""
+
+
+def claims(merged: dict) -> list[dict]:
+    """The study's verdicts, with the training seed as the unit: for each task, each comparison of online PPL with
+    PEBBLE and with CPL, and each of :data:`MEASURES` the record has, ``{"task", "comparison", "measure", "mean", "ci95",
+    "seeds", "verdict"}``, where the verdict reads Welch's 95% interval over seeds of PPL minus the other: ``"ahead"``
+    (its low end above 0), ``"behind"`` (its high end below 0), ``"not distinguished"`` (it holds 0) or ``None`` (fewer
+    than two seeds of either method: not judged)."""
+    out = []
+    for task, entry in merged["tasks"].items():
+        methods = entry["methods"]
+        for other in ("pebble", "cpl"):
+            for measure in MEASURES:
+                key = f"ppl_minus_{other}_{measure}_over_seeds"
+                if key not in entry["comparisons"]:
+                    continue
+                mean, lo, hi = entry["comparisons"][key]
+                seeds = min(len(methods["ppl"]["seeds"]), len(methods[other]["seeds"]))
+                verdict = None if seeds < 2 else "ahead" if lo > 0 else "behind" if hi < 0 else "not distinguished"
+                out.append({"task": task, "comparison": f"ppl_minus_{other}", "measure": measure, "mean": mean, "ci95": [lo, hi],
+                            "seeds": seeds, "verdict": verdict})
+    return out
+
+
+def budget_problems(merged: dict, scale: OnlineScale) -> list[str]:
+    """Every way a finished run of ``merged`` did not get the feedback the study promises (empty: equal feedback):
+    each run asked exactly ``max_feedback`` queries and ran its task's ``total_steps``, to the end of the round that
+    reached it for online PPL / CPL (:meth:`OnlineScale.config_for`)."""
+    problems = []
+    for task, entry in merged["tasks"].items():
+        for method, m in entry["methods"].items():
+            config = scale.config_for(method, task)
+            slack = config.episodes_per_round * config.max_episode_steps if method != "pebble" else 1
+            for seed, curve, queries in zip(m["seeds"], m["curves"], m["queries"]):
+                if queries != config.max_feedback:
+                    problems.append(f"{task} {method} seed {seed}: {queries} queries, not {config.max_feedback}")
+                if not 0 <= curve["env_steps"][-1] - config.total_steps < slack:
+                    problems.append(f"{task} {method} seed {seed}: ended at step {curve['env_steps'][-1]}, not {config.total_steps}")
+    return problems
+
+
 def seed_level(curves: list[dict]) -> dict:
     """What one method's runs show with the training seed as the unit: per seed the final success and the normalised
     area under its success curve (:func:`labcore.seed_stats.area_under_curve` over environment steps), each with the

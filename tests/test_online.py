@@ -522,6 +522,11 @@ def test_every_committed_online_cell_is_current_after_config_fields_were_added()
     committed = {p.name for p in Path(RESULTS_DIR / "online_study" / "cells").glob("*.json")}
     current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
     assert committed and current == committed, f"stale: {sorted(committed - current)}"
+    import json
+
+    from labcore.online_study import PAPER_RECONSTRUCTION, budget_problems
+
+    assert budget_problems(json.loads((RESULTS_DIR / "online_paper.json").read_text()), PAPER_RECONSTRUCTION) == []
 
 
 def test_the_online_learning_benchmarks_verdict_by_hand():
@@ -604,3 +609,32 @@ def test_success_at_equal_distinct_feedback_by_hand():
     assert task["methods"]["pebble"]["success_at_equal_distinct_by_seed"] == [0.4, 0.4]
     assert task["comparisons"]["ppl_minus_pebble_success_at_equal_distinct_over_seeds"][0] == pytest.approx(0.1)
     assert "equal_distinct_queries" not in summarise([_record("ppl", 0, [True]), _record("pebble", 0, [False])])["metaworld/reach-v3"]
+
+
+def test_claims_read_the_interval_over_seeds_and_budget_problems_name_the_run():
+    from labcore.online_study import ONLINE_SCALES, budget_problems, claims, summarise
+
+    def run(method, seed, final):
+        r = _record(method, seed, [final > 0.5])
+        r["curve"] = dict(r["curve"], success=[0.0, final])
+        return r
+
+    task = summarise([run("ppl", 0, 0.9), run("ppl", 1, 0.8), run("pebble", 0, 0.2), run("pebble", 1, 0.3), run("cpl", 0, 0.9)])
+    found = {(c["comparison"], c["measure"]): c for c in claims({"tasks": task})}
+    final = found[("ppl_minus_pebble", "final_success")]
+    assert final["mean"] == pytest.approx(0.6) and final["verdict"] == "ahead" and final["seeds"] == 2   # 0.85 +- 0.07 against 0.25 +- 0.07
+    assert found[("ppl_minus_cpl", "final_success")]["verdict"] is None, "one CPL seed: not judged"
+    assert ("ppl_minus_pebble", "success_at_equal_distinct") not in found, "no distinct counts in these records: no such claim"
+    behind = summarise([run("ppl", 0, 0.1), run("ppl", 1, 0.2), run("pebble", 0, 0.8), run("pebble", 1, 0.9)])
+    assert {c["verdict"] for c in claims({"tasks": behind}) if c["measure"] == "final_success"} == {"behind"}
+    mixed = summarise([run("ppl", 0, 0.1), run("ppl", 1, 0.9), run("pebble", 0, 0.5), run("pebble", 1, 0.6)])
+    assert {c["verdict"] for c in claims({"tasks": mixed}) if c["measure"] == "final_success"} == {"not distinguished"}
+
+    smoke = ONLINE_SCALES["smoke"]
+    ok = _record("ppl", 0, [True]) | {"queries": 100}
+    ok["curve"] = dict(ok["curve"], env_steps=[0, 1500])
+    short = ok | {"seed": 1, "queries": 90}
+    assert budget_problems({"tasks": summarise([ok])}, smoke) == []
+    assert budget_problems({"tasks": summarise([ok, short])}, smoke) == ["metaworld/reach-v3 ppl seed 1: 90 queries, not 100"]
+    late = ok | {"seed": 2, "curve": dict(ok["curve"], env_steps=[0, 1900])}   # rounds of 2 x 150 steps: 1,500 to 1,799 allowed
+    assert budget_problems({"tasks": summarise([late])}, smoke) == ["metaworld/reach-v3 ppl seed 2: ended at step 1900, not 1500"]
