@@ -150,10 +150,14 @@ class OnlinePreferenceConfig:
 def online_kl_steps(actor: SquashedGaussianActor, obs: torch.Tensor, label_mean: torch.Tensor, label_std: torch.Tensor) -> torch.Tensor:
     """``KL(mu_sigma(.|s_t) || pi_theta(.|s_t))`` per step, in closed form: both are squashed Gaussians, and ``tanh``
     (a bijection) leaves the KL of their pre-tanh Gaussians unchanged; ``obs [B, H, d]``, ``label_* [B, H, A]`` -> ``[B, H]``."""
+    return kl_given_distribution(*actor.distribution(obs), label_mean, label_std)
+
+
+def kl_given_distribution(mu: torch.Tensor, std: torch.Tensor, label_mean: torch.Tensor, label_std: torch.Tensor) -> torch.Tensor:
+    """:func:`online_kl_steps` from the policy's pre-tanh ``(mu, std) [B, H, A]`` at the segments' states."""
     if torch.isnan(label_mean).any() or torch.isnan(label_std).any():
         raise ValueError("the exact KL needs each segment's label as a distribution (label_mean, label_std); these segments carry only "
                          "log-densities: use kl='one_sample'.")
-    mu, std = actor.distribution(obs)
     return gaussian_kl(label_mean, label_std, mu, std)
 
 
@@ -161,12 +165,14 @@ def online_pair_loss(method: str, actor: SquashedGaussianActor, segments: dict[s
     """The minibatch loss of ``method`` on labelled pairs: ``segments`` holds ``obs_a [B, H, d]``, ``act_a [B, H, A]``,
     ``label_a [B, H]`` (the behaviour log-densities), ``label_mean_a``, ``label_std_a [B, H, A]`` (the behaviour
     policy's pre-tanh Gaussian), the same for ``b``, and ``y [B]`` = ``P(a preferred)``. Returns ``[]``."""
-    logp_a = actor.log_prob(segments["obs_a"], segments["act_a"])
-    logp_b = actor.log_prob(segments["obs_b"], segments["act_b"])
+    both = lambda name: torch.cat([segments[f"{name}_a"], segments[f"{name}_b"]])  # noqa: E731
+    # one forward pass over both sides serves the log-densities and the exact KL alike (a quarter of the passes of
+    # computing each from its own call; the same values and gradient)
+    mu, std = actor.distribution(both("obs"))
+    logp_a, logp_b = actor.log_prob_given_distribution(mu, std, both("act")).chunk(2)
     if method == "ppl":
         if config.kl == "exact":
-            kl_a = online_kl_steps(actor, segments["obs_a"], segments["label_mean_a"], segments["label_std_a"])
-            kl_b = online_kl_steps(actor, segments["obs_b"], segments["label_mean_b"], segments["label_std_b"])
+            kl_a, kl_b = kl_given_distribution(mu, std, both("label_mean"), both("label_std")).chunk(2)
         else:
             kl_a, kl_b = kl_one_sample(segments["label_a"], logp_a), kl_one_sample(segments["label_b"], logp_b)
         loss = ppl_pair_loss(logp_a, logp_b, kl_a, kl_b, segments["y"], config.alpha, config.gamma, config.lookahead, config.contrastive_bias)

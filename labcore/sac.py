@@ -120,7 +120,12 @@ class SquashedGaussianActor(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``log pi(a|s)`` of executed actions in (-1, 1): ``obs [..., obs_dim]``, ``actions [..., A]`` -> ``[...]``."""
-        mu, std = self.distribution(obs)
+        return self.log_prob_given_distribution(*self.distribution(obs), actions)
+
+    @staticmethod
+    def log_prob_given_distribution(mu: torch.Tensor, std: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """:meth:`log_prob` from the pre-tanh ``(mu, std) [..., A]`` of :meth:`distribution`, for a caller that needs them
+        too (one forward pass instead of two)."""
         u = torch.atanh(actions.clamp(-1 + 1e-6, 1 - 1e-6))
         return squashed_log_prob(u, mu, std)
 

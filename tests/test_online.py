@@ -638,3 +638,39 @@ def test_claims_read_the_interval_over_seeds_and_budget_problems_name_the_run():
     assert budget_problems({"tasks": summarise([ok, short])}, smoke) == ["metaworld/reach-v3 ppl seed 1: 90 queries, not 100"]
     late = ok | {"seed": 2, "curve": dict(ok["curve"], env_steps=[0, 1900])}   # rounds of 2 x 150 steps: 1,500 to 1,799 allowed
     assert budget_problems({"tasks": summarise([late])}, smoke) == ["metaworld/reach-v3 ppl seed 2: ended at step 1900, not 1500"]
+
+
+@pytest.mark.parametrize("method,kl", [("ppl", "exact"), ("ppl", "one_sample"), ("cpl", "exact")])
+def test_the_pair_loss_in_one_pass_equals_each_term_from_its_own_call(method, kl):
+    from labcore.objectives import biased_preference_loss, kl_one_sample, ppl_pair_loss
+    from labcore.online_ppl import online_kl_steps, online_pair_loss
+    from labcore.sac import SquashedGaussianActor
+
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(5, 2, (16,), (-5.0, 2.0))
+    g = torch.Generator().manual_seed(1)
+    seg = {f"{k}_{s}": v for s in "ab" for k, v in {"obs": torch.randn(3, 4, 5, generator=g), "act": torch.rand(3, 4, 2, generator=g) * 1.8 - 0.9,
+                                                     "label": torch.randn(3, 4, generator=g), "label_mean": torch.randn(3, 4, 2, generator=g),
+                                                     "label_std": torch.rand(3, 4, 2, generator=g) + 0.2}.items()}
+    seg["y"] = torch.tensor([1.0, 0.0, 0.5])
+    cfg = OnlinePreferenceConfig(kl=kl, lookahead=2)
+
+    def separate():   # each term from its own forward pass, as written in the module docstring
+        la, lb = actor.log_prob(seg["obs_a"], seg["act_a"]), actor.log_prob(seg["obs_b"], seg["act_b"])
+        if method == "cpl":
+            return biased_preference_loss(cfg.alpha * la.sum(-1), cfg.alpha * lb.sum(-1), seg["y"], cfg.contrastive_bias).mean()
+        if kl == "exact":
+            ka = online_kl_steps(actor, seg["obs_a"], seg["label_mean_a"], seg["label_std_a"])
+            kb = online_kl_steps(actor, seg["obs_b"], seg["label_mean_b"], seg["label_std_b"])
+        else:
+            ka, kb = kl_one_sample(seg["label_a"], la), kl_one_sample(seg["label_b"], lb)
+        return ppl_pair_loss(la, lb, ka, kb, seg["y"], cfg.alpha, cfg.gamma, cfg.lookahead, cfg.contrastive_bias).mean()
+
+    grads = []
+    for loss_fn in (lambda: online_pair_loss(method, actor, seg, cfg), separate):
+        actor.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        grads.append((loss.item(), torch.cat([p.grad.flatten() for p in actor.parameters()])))
+    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-6)
+    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-5, atol=1e-7)
