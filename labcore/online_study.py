@@ -59,9 +59,9 @@ class OnlineScale:
     ``paper`` runs PEBBLE as B-Pref's Meta-World scripts do (:data:`labcore.pebble.BPREF_METAWORLD`: episodes of 500
     steps, dm_control's own 1,000 for point mass) and online PPL / CPL with the choices measured in the ``lab``
     profile (``labcore.benchmarks.online_learns``): the closed-form KL of the stored label, a replay window of the last
-    200 answered pairs, :data:`UPDATES_PER_STEP`, distinct twin queries, every twin group of a round asked (50 per round of ten 500-step
-    episodes, 100 with 1,000-step episodes), so that both budgets run out together. The study's first protocol is
-    :data:`PAPER_RECONSTRUCTION`.
+    200 answered pairs, :data:`UPDATES_PER_STEP`, distinct twin queries, every twin group of a round asked (50 per
+    round of ten 500-step episodes, 100 with 1,000-step episodes), so that both budgets run out together. The study's
+    first protocol is :data:`PAPER_RECONSTRUCTION`.
     """
 
     tasks: tuple[str, ...]
