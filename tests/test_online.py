@@ -674,3 +674,21 @@ def test_the_pair_loss_in_one_pass_equals_each_term_from_its_own_call(method, kl
         grads.append((loss.item(), torch.cat([p.grad.flatten() for p in actor.parameters()])))
     assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-6)
     torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-5, atol=1e-7)
+
+
+def test_every_committed_cell_of_the_bpref_protocol_is_current_and_got_its_budget():
+    import json
+    from pathlib import Path
+
+    from labcore.online_study import ONLINE_SCALES, budget_problems, cells
+    from labcore.paths import RESULTS_DIR
+    from labcore.sweep import Sweep
+
+    folder = RESULTS_DIR / "online_study_bpref"
+    grid = cells("paper")
+    sweep = Sweep(grid, folder)
+    committed = {p.name for p in Path(folder / "cells").glob("*.json")}
+    current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
+    assert committed and current == committed, f"stale: {sorted(committed - current)}"
+    merged = json.loads((RESULTS_DIR / "online_paper_bpref.json").read_text())
+    assert merged["cells_done"] == len(committed) and budget_problems(merged, ONLINE_SCALES["paper"]) == []
