@@ -510,22 +510,29 @@ def test_the_online_sweep_command_runs_a_part_and_merges_it_marked_incomplete(tm
     assert "0 to run" in capsys.readouterr().out and len(list((tmp_path / "run" / "cells").iterdir())) == 1
 
 
-def test_every_committed_online_cell_is_current_after_config_fields_were_added():
+def _committed_cells_current(scale: str, folder: str) -> int:
+    """Assert that every cell file committed under ``RESULTS_DIR / folder`` is a current cell of ``scale``; return how many."""
     from pathlib import Path
 
     from labcore.online_study import cells
     from labcore.paths import RESULTS_DIR
     from labcore.sweep import Sweep
 
-    grid = cells("paper-reconstruction")  # the five cells of the study's first protocol
-    sweep = Sweep(grid, RESULTS_DIR / "online_study")
-    committed = {p.name for p in Path(RESULTS_DIR / "online_study" / "cells").glob("*.json")}
+    grid = cells(scale)
+    sweep = Sweep(grid, RESULTS_DIR / folder)
+    committed = {p.name for p in Path(RESULTS_DIR / folder / "cells").glob("*.json")}
     current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
     assert committed and current == committed, f"stale: {sorted(committed - current)}"
+    return len(committed)
+
+
+def test_every_committed_online_cell_is_current_after_config_fields_were_added():
     import json
 
     from labcore.online_study import PAPER_RECONSTRUCTION, budget_problems
+    from labcore.paths import RESULTS_DIR
 
+    _committed_cells_current("paper-reconstruction", "online_study")  # the five cells of the study's first protocol
     assert budget_problems(json.loads((RESULTS_DIR / "online_paper.json").read_text()), PAPER_RECONSTRUCTION) == []
 
 
@@ -678,17 +685,10 @@ def test_the_pair_loss_in_one_pass_equals_each_term_from_its_own_call(method, kl
 
 def test_every_committed_cell_of_the_bpref_protocol_is_current_and_got_its_budget():
     import json
-    from pathlib import Path
 
-    from labcore.online_study import ONLINE_SCALES, budget_problems, cells
+    from labcore.online_study import ONLINE_SCALES, budget_problems
     from labcore.paths import RESULTS_DIR
-    from labcore.sweep import Sweep
 
-    folder = RESULTS_DIR / "online_study_bpref"
-    grid = cells("paper")
-    sweep = Sweep(grid, folder)
-    committed = {p.name for p in Path(folder / "cells").glob("*.json")}
-    current = {Path(sweep.path(c)).name for c in grid if sweep.record(c.key) is not None}
-    assert committed and current == committed, f"stale: {sorted(committed - current)}"
+    committed = _committed_cells_current("paper", "online_study_bpref")
     merged = json.loads((RESULTS_DIR / "online_paper_bpref.json").read_text())
-    assert merged["cells_done"] == len(committed) and budget_problems(merged, ONLINE_SCALES["paper"]) == []
+    assert merged["cells_done"] == committed and budget_problems(merged, ONLINE_SCALES["paper"]) == []
