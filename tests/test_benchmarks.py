@@ -1,6 +1,7 @@
 """The benchmarks' baselines compute what the lab computes: only their speed differs."""
 
 import numpy as np
+import pytest
 import torch
 
 from labcore import objectives as obj
@@ -74,3 +75,27 @@ def test_the_committed_ppo_seed_spread_is_consistent_with_its_runs():
         assert run["ci95"][0] <= run["success_rate"] <= run["ci95"][1]
         assert len(run["approx_kl_per_iteration"]) == SCALES[record["profile"]].ppo_iterations
     assert record["command"].startswith("python -m labcore.benchmarks.ppo_seed_spread") and "/work" not in record["command"]
+
+
+def test_the_four_pass_baseline_gives_online_ppls_loss_and_gradient():
+    import json
+
+    from labcore.benchmarks.online_pair_loss_speed import four_pass_loss, random_segments
+    from labcore.online_ppl import OnlinePreferenceConfig, online_pair_loss
+    from labcore.paths import RESULTS_DIR
+    from labcore.sac import SquashedGaussianActor
+
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(6, 3, (16,), (-5.0, 2.0))
+    batch = random_segments(4, 5, 6, 3, torch.Generator().manual_seed(2))
+    config = OnlinePreferenceConfig(kl="exact")
+    out = []
+    for loss_of in (four_pass_loss, lambda a, b, c: online_pair_loss("ppl", a, b, c)):
+        actor.zero_grad()
+        loss = loss_of(actor, batch, config)
+        loss.backward()
+        out.append((loss.item(), torch.cat([p.grad.flatten() for p in actor.parameters()])))
+    assert out[0][0] == pytest.approx(out[1][0], rel=1e-6)
+    torch.testing.assert_close(out[0][1], out[1][1], rtol=1e-4, atol=1e-5)
+    record = json.loads((RESULTS_DIR / "benchmark_online_pair_loss.json").read_text())
+    assert record["command"].startswith("python -m labcore.benchmarks.online_pair_loss_speed") and "/work" not in record["command"]
