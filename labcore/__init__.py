@@ -1,14 +1,12 @@
 """labcore: the small library behind the preference-learning lab notebooks.
 
-Each module has one job; labcore/README.md's architecture table lists them and the
-direction of their dependencies. In short: ``profiles`` (the ``LAB_PROFILE``
-switch) and ``toy`` (exact tabular MaxEnt RL, notebook 01) stand alone;
-``envs`` -> ``policies`` -> ``rollouts`` -> ``datasets`` / ``labels`` hold the
-simulator side (notebook 02); ``objectives`` knows only tensors; ``models``,
-``bc``, ``training`` and ``rlhf`` train policies; ``calibration``, ``survey``
-and ``reproduce`` run whole experiments (notebook 03); ``oracle``,
-``segment_data``, ``segment_training``, ``piql`` and ``policy_label_study``
-are the PPL-versus-CPL study (notebook 04); ``__main__`` is the command line.
+Subpackages by role, each importing only those below it (checked by import-linter, ``.importlinter``):
+
+``__main__`` and ``benchmarks`` on top; then ``studies`` (each experiment once) beside ``course`` (assignments,
+setup check); ``sweep`` (the cell runner); ``online`` (SAC, PEBBLE, online PPL/CPL); ``learn`` (objectives and
+trainers); ``data`` (datasets, labels, oracle, segments); ``sim`` (environments, policies, rollouts); ``viz``
+(knows nothing of training); ``core`` (profiles, paths, atomic writes, progress). ``toy`` (exact tabular MaxEnt RL,
+notebook 01) stands alone: numpy and scipy only.
 """
 
 __version__ = "0.1.0"

@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 import sys
 
-from labcore.atomic import write_json_atomic
+from labcore.core.atomic import write_json_atomic
 
 
 _ARGV: list[str] | None = None
@@ -16,7 +16,7 @@ _ARGV: list[str] | None = None
 
 def recorded_command(prefix: str = "python -m labcore") -> str:
     """The command line as a result file records it: file paths inside the checkout made relative to it."""
-    from labcore.paths import display_path
+    from labcore.core.paths import display_path
 
     argv = sys.argv[1:] if _ARGV is None else _ARGV
     return " ".join([prefix] + [display_path(a) if os.path.isabs(a) else a for a in argv])
@@ -31,9 +31,9 @@ def collection_kind(policy: str, noises: list[float] | None) -> str:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from labcore.datasets import check_can_write_dataset, default_dataset_dir, minari_dataset_id, save_dataset
-    from labcore.paths import display_path
-    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+    from labcore.core.paths import display_path
+    from labcore.data.datasets import check_can_write_dataset, default_dataset_dir, minari_dataset_id, save_dataset
+    from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
     if args.out is None:
         args.out = default_dataset_dir(args.env, collection_kind(args.policy, args.noise))
@@ -61,7 +61,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from labcore.calibration import calibrate
+    from labcore.data.calibration import calibrate
 
     result = calibrate(args.env, args.targets, args.noise_levels, args.episodes, args.seed, args.workers, args.max_steps, args.family)
     for target, sigma in result.targets.items():
@@ -72,7 +72,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from labcore.rollouts import PolicySpec, evaluate
+    from labcore.sim.rollouts import PolicySpec, evaluate
 
     spec = PolicySpec.parse(args.policy, None)
     print(f"evaluating {args.policy} on {args.env}: {args.seeds} seeds x {args.goals} goals, deterministic actions")
@@ -86,9 +86,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_train_bc(args: argparse.Namespace) -> int:
-    from labcore.bc import BCConfig, bc_training_record, train_bc
-    from labcore.datasets import load_dataset
-    from labcore.models import save_policy
+    from labcore.data.datasets import load_dataset
+    from labcore.learn.bc import BCConfig, bc_training_record, train_bc
+    from labcore.sim.models import save_policy
 
     data = load_dataset(args.data)
     config = BCConfig(epochs=args.epochs, seed=args.seed)
@@ -100,19 +100,19 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.experiment == "metaworld-dpo":
-        from labcore.reproduce import reproduce_metaworld_dpo
+        from labcore.studies.dpo_pipeline import reproduce_metaworld_dpo
 
         if not args.task or len(args.task) != 1:
             raise ValueError("metaworld-dpo needs exactly one --task, e.g. --task bin-picking-v3.")
         result = reproduce_metaworld_dpo(args.task[0], args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir, policy_dir=args.policy_dir)
     elif args.experiment == "robosuite-dpo":
-        from labcore.lift import reproduce_robosuite_dpo
+        from labcore.studies.lift import reproduce_robosuite_dpo
 
         if args.task and args.task != ["Lift"]:
             raise ValueError("robosuite-dpo runs on Lift only; leave out --task.")
         result = reproduce_robosuite_dpo(args.profile, seed=args.seed, workers=args.workers, rrd_dir=args.rrd_dir, policy_dir=args.policy_dir)
     elif args.experiment == "ppl-study":
-        from labcore.policy_label_study import run_study
+        from labcore.studies.policy_label import run_study
 
         result = run_study(args.profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, max_cells=args.max_cells,
                            methods=args.methods, training_seeds=args.training_seeds)
@@ -120,11 +120,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         result["total_s"] = sum(r["timings_s"]["train"] + r["timings_s"]["evaluate"] for t in result["tasks"].values() for c in t.values()
                                 for m in c["methods"].values() for r in m["per_seed"])
     elif args.experiment == "online":
-        from labcore import online_study
+        from labcore.studies import equal_feedback as online_study
 
         result = online_study.run_study(args.profile, workers=args.workers)
     elif args.experiment == "ppl-metaworld":
-        from labcore.ppl_study import run_ppl_study
+        from labcore.studies.return_label import run_ppl_study
 
         result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
@@ -136,12 +136,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from labcore.paths import display_path
+    from labcore.core.paths import display_path
 
     profile, retries = args.profile, args.retries  # main() has set the profile from $LAB_PROFILE when not given
     if args.study == "check":
-        from labcore import sweep_check
-        from labcore.sweep import Sweep, run_sweep
+        from labcore.sweep import check as sweep_check
+        from labcore.sweep.runner import Sweep, run_sweep
 
         cells = sweep_check.cells(draws=args.draws)
         report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers)
@@ -151,11 +151,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         result = sweep_check.merge(records)
         print(f"check study: total {result['total']:.6f} over {len(result['draws'])} draws")
     elif args.study in ("ppl-study", "ppl-lift"):
-        from labcore.policy_label_study import run_study
+        from labcore.studies.policy_label import run_study
 
         scale = None
         if args.study == "ppl-lift":
-            from labcore.lift import LABEL_STUDY_SCALES
+            from labcore.studies.lift import LABEL_STUDY_SCALES
 
             scale = LABEL_STUDY_SCALES[profile]
         result = run_study(profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, cell_dir=Path(args.out),
@@ -165,8 +165,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
                  + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
     elif args.study == "online":
-        from labcore import online_study
-        from labcore.sweep import Sweep, run_sweep
+        from labcore.studies import equal_feedback as online_study
+        from labcore.sweep.runner import Sweep, run_sweep
 
         cells = online_study.cells(profile)
         selected = online_study.select_cells(cells, args.task, args.methods, args.training_seeds)
@@ -190,8 +190,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         for task, entry in result["tasks"].items():
             print(f"{task}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in entry["methods"].items()))
     elif args.study in ("metaworld-dpo", "robosuite-dpo"):
-        from labcore import dpo_sweep
-        from labcore.sweep import Sweep, run_sweep
+        from labcore.studies import dpo_cells as dpo_sweep
+        from labcore.sweep.runner import Sweep, run_sweep
 
         if args.study == "robosuite-dpo":
             if args.task and args.task != ["Lift"]:
@@ -220,9 +220,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from labcore.envs import check_env_id
-    from labcore.replay import record_rollouts
-    from labcore.rollouts import PolicySpec
+    from labcore.sim.envs import check_env_id
+    from labcore.sim.replay import record_rollouts
+    from labcore.sim.rollouts import PolicySpec
 
     check_env_id(args.env)
     spec = PolicySpec.parse(args.policy, args.noise)
@@ -236,7 +236,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_assignments(args: argparse.Namespace) -> int:
-    from labcore import assignments as asg
+    from labcore.course import assignments as asg
 
     out_root = Path(args.out)
     notebooks = [asg.resolve_notebook(n) for n in args.notebook] if args.notebook else asg.master_notebooks()
@@ -385,10 +385,10 @@ def main(argv: list[str] | None = None) -> int:
     global _ARGV
     args = build_parser().parse_args(argv)
     if getattr(args, "profile", "unset") is None:
-        from labcore.profiles import current_profile
+        from labcore.core.profiles import current_profile
 
         args.profile = current_profile()
-    from labcore.parallel import interrupts_stop_the_process
+    from labcore.core.parallel import interrupts_stop_the_process
 
     _ARGV = None if argv is None else list(argv)
     try:

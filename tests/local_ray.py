@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from labcore.sweep import RAY_ENV
+from labcore.sweep.runner import RAY_ENV
 from sockets import processes as _processes
 
 OBJECT_STORE_BYTES = 100_000_000  # Ray reserves 7.5 GB per node by default

@@ -10,7 +10,7 @@ checks that the check itself can fail.
 import nbformat
 import pytest
 
-from labcore import assignments
+from labcore.course import assignments
 
 
 

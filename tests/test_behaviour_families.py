@@ -3,7 +3,7 @@
 import pytest
 
 from labcore.benchmarks.behaviour_families import OLD_ROW_DEFAULTS, row_key, with_intervals
-from labcore.rollouts import wilson_interval
+from labcore.sim.rollouts import wilson_interval
 
 
 def test_a_rows_intervals_come_from_its_seeds():

@@ -9,12 +9,12 @@ import torch
 from scipy import integrate
 from scipy.stats import norm
 
-from labcore import behaviour_labels as bl
-from labcore import objectives as obj
-from labcore.models import GaussianMLPConfig, policy_from_config
-from labcore.segment_data import SegmentPool
-from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, check_labels, pair_batch_loss
-from labcore.training import EpisodeTensors
+from labcore.data import behaviour_labels as bl
+from labcore.data.segment_data import SegmentPool
+from labcore.learn import objectives as obj
+from labcore.learn.pair_training import EpisodeTensors
+from labcore.learn.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, check_labels, pair_batch_loss
+from labcore.sim.models import GaussianMLPConfig, gaussian_cross_entropy_from_moments, policy_from_config
 
 
 def test_uniform_and_squashed_moments_against_quadrature():
@@ -50,7 +50,7 @@ def test_exact_kl_of_a_mixture_label_from_a_truncated_policy_matches_quadrature(
     kl = integrate.quad(lambda a: mu(a) * (math.log(mu(a)) - math.log(pi(a))), -1 + 1e-12, 1 - 1e-12, points=peaks, limit=500)[0]
     m1, m2 = bl.label_moments(labels, "identity")
     f = lambda x: torch.tensor(x, dtype=torch.float64).reshape(1, 1)  # noqa: E731
-    cross = obj.gaussian_cross_entropy_from_moments(f(centre), f(std), torch.as_tensor(m1), torch.as_tensor(m2)) + math.log(mass)
+    cross = gaussian_cross_entropy_from_moments(f(centre), f(std), torch.as_tensor(m1), torch.as_tensor(m2)) + math.log(mass)
     neg, err = bl.label_neg_entropy(labels, "identity", samples=100_000)
     assert err[0] < 0.01
     assert float(obj.label_kl(cross, torch.as_tensor(neg))[0]) == pytest.approx(kl, abs=4 * err[0] + 1e-6)
@@ -63,7 +63,7 @@ def test_exact_kl_between_squashed_gaussians_is_the_gaussian_kl_of_their_pre_tan
     neg, err = bl.label_neg_entropy(labels, "atanh", samples=50_000)
     assert neg[0] == pytest.approx(-2 * math.log(sd * math.sqrt(2 * math.pi * math.e)), abs=4 * err[0])
     mu_p, s_p = torch.tensor([[0.1, 0.3]], dtype=torch.float64), torch.tensor([[0.4, 0.6]], dtype=torch.float64)
-    cross = obj.gaussian_cross_entropy_from_moments(mu_p, s_p, torch.as_tensor(m1), torch.as_tensor(m2))
+    cross = gaussian_cross_entropy_from_moments(mu_p, s_p, torch.as_tensor(m1), torch.as_tensor(m2))
     exact_neg = -2 * math.log(sd * math.sqrt(2 * math.pi * math.e))
     closed = obj.gaussian_kl(torch.tensor([[0.7, -0.2]], dtype=torch.float64), torch.full((1, 2), sd, dtype=torch.float64), mu_p, s_p)
     assert float(cross[0]) + exact_neg == pytest.approx(float(closed[0]), rel=1e-12)
@@ -200,7 +200,7 @@ def test_labels_are_rebuilt_from_the_episodes_and_refused_for_other_policies(sma
 
 @pytest.fixture(scope="module")
 def small_mixture_episodes():
-    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+    from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
     episodes = run_jobs(collection_jobs("metaworld/bin-picking-v3", 2, 0, max_episode_steps=30), [PolicySpec("mixture", 0.1, epsilon=0.3)],
                         workers=1, progress=False)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from labcore import objectives as obj
 from labcore.benchmarks.course_report_code import CourseReportPolicy, course_report_dpo_epoch, course_report_dpo_loss
-from labcore.models import GaussianMLPPolicy
+from labcore.learn import objectives as obj
+from labcore.sim.models import GaussianMLPPolicy
 
 
 def _policies():
@@ -65,8 +65,8 @@ def test_ppo_seed_spread_asks_for_a_seed_before_any_work():
 def test_the_committed_ppo_seed_spread_is_consistent_with_its_runs():
     import json
 
-    from labcore.paths import RESULTS_DIR
-    from labcore.reproduce import SCALES
+    from labcore.core.paths import RESULTS_DIR
+    from labcore.studies.dpo_pipeline import SCALES
 
     record = json.loads((RESULTS_DIR / "ppo_seed_spread_lab.json").read_text())
     rates = [run["success_rate"] for run in record["ppo_by_seed"].values()]
@@ -81,9 +81,9 @@ def test_the_four_pass_baseline_gives_online_ppls_loss_and_gradient():
     import json
 
     from labcore.benchmarks.online_pair_loss_speed import four_pass_loss, random_segments
-    from labcore.online_ppl import OnlinePreferenceConfig, online_pair_loss
-    from labcore.paths import RESULTS_DIR
-    from labcore.sac import SquashedGaussianActor
+    from labcore.core.paths import RESULTS_DIR
+    from labcore.online.contrastive import OnlinePreferenceConfig, online_pair_loss
+    from labcore.online.sac import SquashedGaussianActor
 
     torch.manual_seed(0)
     actor = SquashedGaussianActor(6, 3, (16,), (-5.0, 2.0))

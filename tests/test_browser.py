@@ -35,8 +35,8 @@ def _pixels(png: bytes) -> np.ndarray:
 
 
 def test_the_meshcat_page_draws_the_robot_plays_and_stays_offline(tmp_path, browser):
-    from labcore.replay import record_rollouts
-    from labcore.rollouts import PolicySpec
+    from labcore.sim.replay import record_rollouts
+    from labcore.sim.rollouts import PolicySpec
 
     page_file = tmp_path / "rollout.html"
     record_rollouts("metaworld/bin-picking-v3", PolicySpec("scripted", 0.0), 1, tmp_path / "rollout.rrd", page_file,
@@ -75,10 +75,10 @@ from pathlib import Path
 while not Path("go").exists():
     time.sleep(0.2)
 import numpy as np, torch
-from labcore.labels import report_rule_pairs
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
-from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.data.labels import report_rule_pairs
+from labcore.learn.pair_training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.sim.models import GaussianMLPConfig, GaussianMLPPolicy
+from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 from labcore.viz.rerun_metrics import RerunMetricsLogger
 episodes = run_jobs(collection_jobs("dmc/point_mass-easy", 12, seed=0, max_episode_steps=30, policy_indices=[i % 2 for i in range(12)]),
                     [PolicySpec("scripted", 0.1), PolicySpec("scripted", 0.8)], workers=1, progress=False)
@@ -98,7 +98,7 @@ train_preferences(reference, data, PairIndex.from_pairs(pairs, episodes, data.ob
                   PreferenceConfig(method="dpo", epochs=EPOCHS, batch_size=8, lr=3e-3), on_epoch=[logger, paced], progress=False)
 logger.close()
 print("training done")""",
-    """from labcore.replay import record_rollouts
+    """from labcore.sim.replay import record_rollouts
 record_rollouts("metaworld/bin-picking-v3", PolicySpec("scripted", 0.0), 1, "scene.rrd", max_episode_steps=80, progress=False, live=viewer)
 print("rollout done")""",
 ]
@@ -249,12 +249,12 @@ def test_a_training_cell_streams_its_curves_and_a_rollout_its_scene_into_the_inl
 
 PANEL_CELLS = [
     """import numpy as np
-from labcore.envs import EnvSpec, make_env_from_spec
-from labcore.labels import SegmentPairs
-from labcore.policies import scripted_policy
-from labcore.replay import rollout_with_poses
-from labcore.rollouts import EpisodeJob
-from labcore.teacher_panel import TeacherPanel
+from labcore.data.labels import SegmentPairs
+from labcore.online.teacher_panel import TeacherPanel
+from labcore.sim.envs import EnvSpec, make_env_from_spec
+from labcore.sim.policies import scripted_policy
+from labcore.sim.replay import rollout_with_poses
+from labcore.sim.rollouts import EpisodeJob
 
 env_id = "metaworld/bin-picking-v3"
 episodes = []

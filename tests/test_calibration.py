@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from labcore.calibration import noise_for_target
+from labcore.data.calibration import noise_for_target
 
 
 def test_interpolates_the_crossing():
@@ -26,8 +26,8 @@ def test_out_of_range_and_bad_grids():
 
 
 def test_families_build_their_behaviour_policies():
-    from labcore.calibration import MIXTURE_STD, behaviour_spec
-    from labcore.policies import NoisyScriptedPolicy, UniformMixtureScriptedPolicy
+    from labcore.data.calibration import MIXTURE_STD, behaviour_spec
+    from labcore.sim.policies import NoisyScriptedPolicy, UniformMixtureScriptedPolicy
 
     gaussian, mixture = behaviour_spec("gaussian", 0.3), behaviour_spec("mixture", 0.4)
     assert isinstance(gaussian.build("metaworld/door-open-v3"), NoisyScriptedPolicy) and gaussian.noise_std == 0.3
@@ -40,8 +40,8 @@ def test_families_build_their_behaviour_policies():
 
 
 def test_committed_mixture_calibrations_cover_the_ppl_tasks():
-    from labcore.policies import LIFT_TASK
-    from labcore.policy_label_study import PPL_TASKS, behaviour_levels
+    from labcore.sim.policies import LIFT_TASK
+    from labcore.studies.policy_label import PPL_TASKS, behaviour_levels
 
     for task in PPL_TASKS + (LIFT_TASK,):
         levels = behaviour_levels(task)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from labcore.datasets import DatasetError, PreferencePair, load_dataset, save_dataset, write_pairs
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+from labcore.data.datasets import DatasetError, PreferencePair, load_dataset, save_dataset, write_pairs
+from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
 ENV = "metaworld/bin-picking-v3"
 
@@ -21,7 +21,7 @@ def record():
 
 
 def test_stored_log_likelihood_is_the_gaussian_density(episodes):
-    from labcore.policies import scripted_policy
+    from labcore.sim.policies import scripted_policy
 
     expert = scripted_policy(ENV, 0.3)
     for ep in episodes:
@@ -61,7 +61,7 @@ def test_inconsistent_episodes_are_refused(tmp_path, episodes):
 
 
 def test_no_half_written_dataset(tmp_path, episodes, monkeypatch):
-    import labcore.datasets as ds
+    import labcore.data.datasets as ds
 
     save_dataset(tmp_path / "d-v0", episodes[:2], record())
     before = load_dataset(tmp_path / "d-v0")
@@ -133,8 +133,8 @@ def test_minari_itself_lists_opens_and_rebuilds_the_environment_of_a_lab_dataset
 
     import minari
 
-    from labcore.datasets import default_dataset_dir, minari_dataset_id
-    from labcore.envs import make_env
+    from labcore.data.datasets import default_dataset_dir, minari_dataset_id
+    from labcore.sim.envs import make_env
 
     monkeypatch.setenv("LAB_RUNS_DIR", str(tmp_path))
     folder = default_dataset_dir(ENV, "scripted-noise0_3")
@@ -167,8 +167,8 @@ def test_a_saved_dataset_stores_the_environments_true_observation_space(tmp_path
     and every stored observation lies inside it."""
     import minari
 
-    from labcore.datasets import default_dataset_dir, minari_dataset_id
-    from labcore.envs import make_env
+    from labcore.data.datasets import default_dataset_dir, minari_dataset_id
+    from labcore.sim.envs import make_env
 
     monkeypatch.setenv("LAB_RUNS_DIR", str(tmp_path))
     folder = default_dataset_dir(ENV, "space")

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from labcore.envs import UnknownEnvironmentError, make_env, mujoco_handles, valid_env_ids
-from labcore.policies import scripted_policy
+from labcore.sim.envs import UnknownEnvironmentError, make_env, mujoco_handles, valid_env_ids
+from labcore.sim.policies import scripted_policy
 
 
 def rollout(env, policy, seed, steps):
@@ -28,7 +28,7 @@ def test_robosuite_unknown_task_is_named():
 
 
 def test_robosuite_lift_layout_seeding_and_handles():
-    from labcore.envs import ROBOSUITE_OBS_KEYS
+    from labcore.sim.envs import ROBOSUITE_OBS_KEYS
 
     env = make_env("robosuite/Lift", max_episode_steps=5)
     assert env.observation_space.shape == (sum(n for _, n in ROBOSUITE_OBS_KEYS),) == (42,)
@@ -97,7 +97,7 @@ def test_robosuite_import_prints_no_machine_path():
     import subprocess
     import sys
 
-    run = subprocess.run([sys.executable, "-c", "from labcore.envs import make_env; make_env('robosuite/Lift', max_episode_steps=5)"],
+    run = subprocess.run([sys.executable, "-c", "from labcore.sim.envs import make_env; make_env('robosuite/Lift', max_episode_steps=5)"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "setup_macros" not in run.stderr + run.stdout and "site-packages" not in run.stderr + run.stdout
@@ -106,25 +106,25 @@ def test_robosuite_import_prints_no_machine_path():
 def test_meta_world_goal_sets_are_kept_on_disk_and_equal_mt1s(tmp_path, monkeypatch):
     import metaworld
 
-    from labcore.envs import _metaworld_benchmark, goal_cache_dir
+    from labcore.sim.envs import metaworld_goals, goal_cache_dir
 
     monkeypatch.setenv("LAB_RUNS_DIR", str(tmp_path))
-    _metaworld_benchmark.cache_clear()
+    metaworld_goals.cache_clear()
     try:
-        drawn = _metaworld_benchmark("reach-v3", 12)
+        drawn = metaworld_goals("reach-v3", 12)
         path = goal_cache_dir() / "reach-v3_seed12.pkl"
         assert path.is_file() and str(path).startswith(str(tmp_path))
-        _metaworld_benchmark.cache_clear()
-        kept = _metaworld_benchmark("reach-v3", 12)
+        metaworld_goals.cache_clear()
+        kept = metaworld_goals("reach-v3", 12)
         expected = metaworld.MT1("reach-v3", seed=12)
         assert [t.data for t in kept.train_tasks] == [t.data for t in drawn.train_tasks] == [t.data for t in expected.train_tasks]
         assert kept.train_classes["reach-v3"] is expected.train_classes["reach-v3"]
         path.write_bytes(b"\x80\x04 truncated")  # a damaged file is drawn again and rewritten, not trusted
-        _metaworld_benchmark.cache_clear()
-        assert [t.data for t in _metaworld_benchmark("reach-v3", 12).train_tasks] == [t.data for t in expected.train_tasks]
+        metaworld_goals.cache_clear()
+        assert [t.data for t in metaworld_goals("reach-v3", 12).train_tasks] == [t.data for t in expected.train_tasks]
         assert len(__import__("pickle").loads(path.read_bytes())) == 50
     finally:
-        _metaworld_benchmark.cache_clear()
+        metaworld_goals.cache_clear()
 
 
 @pytest.mark.parametrize("task", ["bin-picking-v3", "door-open-v3", "sweep-into-v3"])
@@ -134,7 +134,7 @@ def test_an_environment_built_from_a_copied_compiled_model_runs_the_same_episode
 
     import mujoco
 
-    import labcore.envs as envs
+    import labcore.sim.envs as envs
     from test_reset_cache import noisy_expert_episode
 
     original = mujoco.MjModel.__dict__["from_xml_path"]

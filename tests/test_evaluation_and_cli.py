@@ -6,8 +6,8 @@ import torch
 from scipy.stats import norm
 
 from labcore.__main__ import main
-from labcore.bc import BCConfig, train_bc
-from labcore.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
+from labcore.learn.bc import BCConfig, train_bc
+from labcore.sim.rollouts import PolicySpec, collection_jobs, evaluate, run_jobs, wilson_interval
 
 
 @pytest.mark.parametrize("k, n", [(0, 50), (37, 50), (50, 50), (3, 7)])
@@ -61,7 +61,7 @@ def test_recorded_commands_carry_no_machine_paths(monkeypatch):
     import sys
 
     from labcore.__main__ import recorded_command
-    from labcore.paths import REPO_ROOT
+    from labcore.core.paths import REPO_ROOT
 
     out = str(REPO_ROOT / "assets" / "results" / "x.json")
     monkeypatch.setattr(sys, "argv", ["labcore", "reproduce", "ppl-study", "--out", out, "--task", "bin-picking-v3"])
@@ -72,7 +72,7 @@ def test_share_at_limits_by_hand_and_on_bad_input():
     import numpy as np
     import pytest
 
-    from labcore.rollouts import share_at_limits
+    from labcore.sim.rollouts import share_at_limits
 
     assert share_at_limits(np.array([[1.0, 0.0], [-0.9995, 0.5]])) == 0.5
     assert share_at_limits(np.array([[0.6, 0.0]]), tolerance=0.5) == 0.5
@@ -85,7 +85,7 @@ def test_first_lift_step_by_hand_and_on_bad_input():
     import numpy as np
     import pytest
 
-    from labcore.lift import first_lift_step
+    from labcore.studies.lift import first_lift_step
 
     assert first_lift_step(np.array([0.82, 0.84, 0.8401, 0.9])) == 2
     assert first_lift_step(np.full(10, 0.82)) == -1
@@ -98,7 +98,7 @@ def test_the_committed_lift_result_has_a_competent_reference_and_its_scripted_ce
     with the first scripted controller), and the file records the scripted controller on the same episodes."""
     import json
 
-    from labcore.paths import RESULTS_DIR
+    from labcore.core.paths import RESULTS_DIR
 
     result = json.loads((RESULTS_DIR / "robosuite-dpo_paper.json").read_text())
     bc, scripted = result["methods"]["bc"], result["scripted_controller"]

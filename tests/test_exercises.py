@@ -1,8 +1,8 @@
-"""labcore.exercises.use_answer: the lesson goes on with the student's function only when it works."""
+"""labcore.course.exercises.use_answer: the lesson goes on with the student's function only when it works."""
 
 import numpy as np
 
-from labcore.exercises import use_answer
+from labcore.course.exercises import use_answer
 
 
 def reference(x):

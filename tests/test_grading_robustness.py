@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import wrong_answers
-from labcore import answer_checks, assignments
+from labcore.course import answer_checks
+from labcore.course import assignments
 
 
 def test_close_follows_numpys_rule_without_broadcasting_or_nan():

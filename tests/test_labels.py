@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.special import expit
 
-from labcore.labels import TEACHERS, Teacher, return_labels, sample_segment_pairs, report_rule_pairs, report_rule_label
-from labcore.rollouts import Episode, EpisodeJob
-from labcore.envs import EnvSpec
+from labcore.data.labels import TEACHERS, Teacher, return_labels, sample_segment_pairs, report_rule_pairs, report_rule_label
+from labcore.sim.envs import EnvSpec
+from labcore.sim.rollouts import Episode, EpisodeJob
 
 
 def fake_episode(rewards, success_at=None, episode_id=0):
@@ -149,7 +149,7 @@ def test_segment_sampling():
 
 
 def test_myopic_return_and_stochastic_probability_by_hand():
-    from labcore.labels import myopic_return, stochastic_preference_probability
+    from labcore.data.labels import myopic_return, stochastic_preference_probability
 
     assert myopic_return(np.array([1.0, 2.0, 4.0]), 0.5) == pytest.approx(0.25 * 1 + 0.5 * 2 + 4)
     np.testing.assert_allclose(myopic_return(np.ones((2, 2, 3)), 1.0), np.full((2, 2), 3.0))

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labcore.envs import make_env
-from labcore.oracle import expert_rollout, restore_check
-from labcore.policies import LIFT_LOCATIONS, mislocated, mixture_policy, mixture_policy_of, sample_action, scripted_policy
-from labcore.sim_state import RobosuiteSnapshot, capture_state, robosuite_objects
+from labcore.data.oracle import expert_rollout, restore_check
+from labcore.sim.envs import make_env
+from labcore.sim.policies import LIFT_LOCATIONS, mislocated, mixture_policy, mixture_policy_of, sample_action, scripted_policy
+from labcore.sim.sim_state import RobosuiteSnapshot, capture_state, robosuite_objects
 
 pytest.importorskip("robosuite")
 

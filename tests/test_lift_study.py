@@ -6,13 +6,13 @@ import json
 
 import pytest
 
-from labcore import policy_label_study as study
+from labcore.studies import policy_label as study
 
 pytest.importorskip("robosuite")
 
 
 def test_the_lift_study_runs_through_the_sweep_runner_with_its_labels_estimator_and_family_in_every_cell(tmp_path, capsys):
-    from labcore.lift import LABEL_STUDY_SCALES
+    from labcore.studies.lift import LABEL_STUDY_SCALES
 
     scale = LABEL_STUDY_SCALES["smoke"]
     kwargs = dict(scale=scale, cell_dir=tmp_path / "cells", storage=tmp_path / "store", workers=1, progress=False,
@@ -39,7 +39,7 @@ def test_the_lift_study_runs_through_the_sweep_runner_with_its_labels_estimator_
 def test_every_committed_lift_cell_is_current_and_names_its_estimator_and_family():
     """The Lift study's committed cells (``assets/results/ppl_lift/paper``) all count as done under today's protocol,
     and each method cell says which KL estimator and behaviour family made it."""
-    from labcore.lift import LABEL_CELL_DIR, LABEL_STUDY_SCALES
+    from labcore.studies.lift import LABEL_CELL_DIR, LABEL_STUDY_SCALES
 
     merged = study.merge_cells("paper", LABEL_STUDY_SCALES["paper"], cell_dir=LABEL_CELL_DIR, experiment="ppl-lift")
     done = {f"Lift__{d}__{m}__seed{r['seed']}.json" for d, cell in merged.get("tasks", {}).get("Lift", {}).items()

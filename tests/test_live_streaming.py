@@ -97,7 +97,7 @@ def test_training_curves_reach_the_viewer_epoch_by_epoch_and_the_file_at_the_end
 
 
 def test_an_interrupted_training_leaves_no_recording(tmp_path):
-    from labcore.reproduce import closing_loggers, curve_loggers
+    from labcore.studies.dpo_pipeline import closing_loggers, curve_loggers
 
     with pytest.raises(KeyboardInterrupt):
         with closing_loggers(curve_loggers(tmp_path, "metaworld/bin-picking-v3", "smoke", "dpo", 3)) as callbacks:
@@ -116,8 +116,8 @@ def test_each_kind_of_metric_gets_its_own_plot():
 
 
 def test_a_rollout_streams_step_by_step_at_the_simulations_pace_and_saves_the_same_scene(tmp_path, pushes):
-    from labcore.replay import record_rollouts
-    from labcore.rollouts import PolicySpec
+    from labcore.sim.replay import record_rollouts
+    from labcore.sim.rollouts import PolicySpec
     from labcore.viz import rerun_scene as rs
 
     seen, state = pushes

@@ -1,11 +1,11 @@
-"""labcore.objectives against hand-computed values, finite differences, gradient signs and extreme inputs."""
+"""labcore.learn.objectives against hand-computed values, finite differences, gradient signs and extreme inputs."""
 
 import math
 
 import pytest
 import torch
 
-from labcore import objectives as obj
+from labcore.learn import objectives as obj
 
 
 

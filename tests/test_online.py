@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from labcore import sac
-from labcore.labels import Teacher
-from labcore.online import SegmentStore, distinct_pairs, twin_groups_per_round, twin_pairs, uniform_pairs
-from labcore.online_ppl import OnlinePreferenceConfig, online_kl_steps, online_pair_loss, replay_start, run_online_preferences, train_on_pairs
-from labcore.pebble import (PebbleConfig, PreferenceData, RewardEnsemble, RunningStd, disagreement, fit_reward_ensemble,
+from labcore.data.labels import Teacher
+from labcore.online import sac
+from labcore.online.common import SegmentStore, distinct_pairs, twin_groups_per_round, twin_pairs, uniform_pairs
+from labcore.online.contrastive import OnlinePreferenceConfig, online_kl_steps, online_pair_loss, replay_start, run_online_preferences, train_on_pairs
+from labcore.online.pebble import (PebbleConfig, PreferenceData, RewardEnsemble, RunningStd, disagreement, fit_reward_ensemble,
                             knn_state_entropy, run_pebble)
 
 
@@ -167,8 +167,8 @@ def test_twin_pairs_compare_the_same_slot_of_twin_episodes():
 
 
 def test_twin_episodes_start_in_the_same_state():
-    from labcore.online import GoalEnvironments
-    from labcore.online_ppl import collect_episode
+    from labcore.online.common import GoalEnvironments
+    from labcore.online.contrastive import collect_episode
 
     envs = GoalEnvironments("metaworld/reach-v3", 20)
     torch.manual_seed(0)
@@ -290,7 +290,7 @@ def test_an_online_run_with_the_new_choices_counts_distinct_queries_and_updates_
 
 
 def test_pebbles_query_pool_is_a_fifo_of_the_last_finished_episodes():
-    from labcore.pebble import _query_pairs, query_pool
+    from labcore.online.pebble import _query_pairs, query_pool
 
     bounds = [(0, 10), (10, 20), (20, 30), (30, 40), (40, 50)]
     assert query_pool(bounds, 2) == [(30, 40), (40, 50)] and query_pool(bounds, 0) == bounds and query_pool(bounds, 9) == bounds
@@ -373,8 +373,8 @@ def _record(method, seed, successes, returns=(1.0, 2.0)):
 
 
 def test_summary_pools_seeds_and_compares_with_newcombe():
-    from labcore.online_study import summarise
-    from labcore.rollouts import difference_interval, wilson_interval
+    from labcore.sim.rollouts import difference_interval, wilson_interval
+    from labcore.studies.equal_feedback import summarise
 
     records = [_record("ppl", 0, [True, True, False, True]), _record("ppl", 1, [True, False, True, True], (3.0, 6.0)),
                _record("pebble", 0, [False] * 4), _record("pebble", 1, [True, False, False, False])]
@@ -387,7 +387,7 @@ def test_summary_pools_seeds_and_compares_with_newcombe():
 
 
 def test_study_cells_round_trip_and_merge_names_missing_cells():
-    from labcore.online_study import ONLINE_SCALES, _config_record, _job_from_record, cells, jobs_for, merge
+    from labcore.studies.equal_feedback import ONLINE_SCALES, _config_record, _job_from_record, cells, jobs_for, merge
 
     for job in jobs_for(ONLINE_SCALES["paper"]):
         assert _job_from_record(_config_record(job)) == job  # a cell rebuilds exactly the run it names
@@ -401,7 +401,7 @@ def test_study_cells_round_trip_and_merge_names_missing_cells():
 
 
 def test_partial_merge_says_what_is_missing_and_cells_can_be_selected():
-    from labcore.online_study import cells, merge, select_cells
+    from labcore.studies.equal_feedback import cells, merge, select_cells
 
     grid = cells("smoke")
     chosen = select_cells(grid, tasks=["reach-v3"], methods=["ppl", "cpl"], seeds=[1])
@@ -424,8 +424,8 @@ def test_partial_merge_says_what_is_missing_and_cells_can_be_selected():
 
 
 def test_curve_callback_logs_every_new_point_once():
-    from labcore.online import Evaluation, LearningCurve
-    from labcore.online_study import curve_to_rerun
+    from labcore.online.common import Evaluation, LearningCurve
+    from labcore.studies.equal_feedback import curve_to_rerun
 
     calls = []
     log = curve_to_rerun(lambda step, metrics: calls.append((step, metrics)), "ppl")
@@ -442,8 +442,8 @@ def test_curve_callback_logs_every_new_point_once():
 def test_segments_of_pairs_cut_the_named_windows():
     from types import SimpleNamespace
 
-    from labcore.labels import SegmentPairs
-    from labcore.online import segments_of_pairs
+    from labcore.data.labels import SegmentPairs
+    from labcore.online.common import segments_of_pairs
 
     episodes = [SimpleNamespace(observations=np.arange(11.0)[:, None] + 100 * e, actions=np.arange(10.0)[:, None], rewards=np.arange(10.0) + e,
                                 log_prob=-np.arange(10.0)) for e in range(2)]
@@ -455,8 +455,8 @@ def test_segments_of_pairs_cut_the_named_windows():
 
 
 def test_a_sweep_cell_keeps_its_curve_in_rerun_and_its_final_actor(tmp_path):
-    from labcore.online_study import cell_actor, cells
-    from labcore.sweep import Sweep, run_sweep
+    from labcore.studies.equal_feedback import cell_actor, cells
+    from labcore.sweep.runner import Sweep, run_sweep
     from labcore.viz.rerun_metrics import read_scalar_series
 
     cell = next(c for c in cells("smoke") if c.key == "metaworld/reach-v3/ppl/seed0")
@@ -466,8 +466,8 @@ def test_a_sweep_cell_keeps_its_curve_in_rerun_and_its_final_actor(tmp_path):
     logged = read_scalar_series(sweep.artefact_dir(cell) / "curve.rrd")
     assert logged["online/ppl_success"] == list(zip(record["curve"]["env_steps"], record["curve"]["success"]))
     assert [q for _, q in logged["online/ppl_queries"]] == record["curve"]["queries"]
-    from labcore.online import GoalEnvironments, evaluate_actor
-    from labcore.online_study import _job_from_record
+    from labcore.online.common import GoalEnvironments, evaluate_actor
+    from labcore.studies.equal_feedback import _job_from_record
 
     job = _job_from_record(cell.config)
     actor = cell_actor(tmp_path, cell.key, profile="smoke")
@@ -479,7 +479,7 @@ def test_a_sweep_cell_keeps_its_curve_in_rerun_and_its_final_actor(tmp_path):
 
 
 def test_runs_in_workers_stream_every_evaluation_back_as_it_happens():
-    from labcore.online_study import ONLINE_SCALES, curve_names, jobs_for, run_online_jobs
+    from labcore.studies.equal_feedback import ONLINE_SCALES, curve_names, jobs_for, run_online_jobs
 
     jobs = [j for j in jobs_for(ONLINE_SCALES["smoke"]) if j.method in ("ppl", "cpl") and j.seed == 0]
     received = []
@@ -514,9 +514,9 @@ def _committed_cells_current(scale: str, folder: str) -> int:
     """Assert that every cell file committed under ``RESULTS_DIR / folder`` is a current cell of ``scale``; return how many."""
     from pathlib import Path
 
-    from labcore.online_study import cells
-    from labcore.paths import RESULTS_DIR
-    from labcore.sweep import Sweep
+    from labcore.core.paths import RESULTS_DIR
+    from labcore.studies.equal_feedback import cells
+    from labcore.sweep.runner import Sweep
 
     grid = cells(scale)
     sweep = Sweep(grid, RESULTS_DIR / folder)
@@ -529,8 +529,8 @@ def _committed_cells_current(scale: str, folder: str) -> int:
 def test_every_committed_online_cell_is_current_after_config_fields_were_added():
     import json
 
-    from labcore.online_study import PAPER_RECONSTRUCTION, budget_problems
-    from labcore.paths import RESULTS_DIR
+    from labcore.core.paths import RESULTS_DIR
+    from labcore.studies.equal_feedback import PAPER_RECONSTRUCTION, budget_problems
 
     _committed_cells_current("paper-reconstruction", "online_study")  # the five cells of the study's first protocol
     assert budget_problems(json.loads((RESULTS_DIR / "online_paper.json").read_text()), PAPER_RECONSTRUCTION) == []
@@ -562,7 +562,7 @@ def test_pebble_speed_phase_rates_from_hand_made_time_stamps():
 
 def test_bpref_metaworld_settings_are_the_scripts_values():
     """B-Pref's ``scripts/<task>/<budget>/oracle/run_PEBBLE.sh`` flags, read by hand (see ``BPREF_METAWORLD``'s docstring)."""
-    from labcore.pebble import BPREF_METAWORLD
+    from labcore.online.pebble import BPREF_METAWORLD
 
     c = BPREF_METAWORLD
     assert (c.max_episode_steps, c.seed_steps, c.unsup_steps, c.interact_every, c.queries_per_session, c.reward_epochs) == (500, 1000, 9000, 5000, 50, 10)
@@ -571,9 +571,9 @@ def test_bpref_metaworld_settings_are_the_scripts_values():
 
 
 def test_the_paper_scale_runs_pebble_as_bpref_and_spends_both_budgets_on_every_task():
-    from labcore.online import twin_groups_per_round
-    from labcore.online_study import EARLIER_SCALES, ONLINE_SCALES, cells, jobs_for, online_scale
-    from labcore.pebble import BPREF_METAWORLD
+    from labcore.online.common import twin_groups_per_round
+    from labcore.online.pebble import BPREF_METAWORLD
+    from labcore.studies.equal_feedback import EARLIER_SCALES, ONLINE_SCALES, cells, jobs_for, online_scale
 
     scale = ONLINE_SCALES["paper"]
     jobs = jobs_for(scale)
@@ -600,7 +600,7 @@ def test_the_paper_scale_runs_pebble_as_bpref_and_spends_both_budgets_on_every_t
 
 
 def test_success_at_equal_distinct_feedback_by_hand():
-    from labcore.online_study import success_at_distinct, summarise
+    from labcore.studies.equal_feedback import success_at_distinct, summarise
 
     curve = {"env_steps": [0, 10, 20, 30], "queries": [0, 40, 80, 120], "distinct_queries": [0, 40, 80, 100],
              "success": [0.0, 0.2, 0.5, 0.9], "mean_return": [0.0] * 4, "wall_s": [0.0] * 4}
@@ -619,7 +619,7 @@ def test_success_at_equal_distinct_feedback_by_hand():
 
 
 def test_claims_read_the_interval_over_seeds_and_budget_problems_name_the_run():
-    from labcore.online_study import ONLINE_SCALES, budget_problems, claims, summarise
+    from labcore.studies.equal_feedback import ONLINE_SCALES, budget_problems, claims, summarise
 
     def run(method, seed, final):
         r = _record(method, seed, [final > 0.5])
@@ -649,17 +649,20 @@ def test_claims_read_the_interval_over_seeds_and_budget_problems_name_the_run():
 
 @pytest.mark.parametrize("method,kl", [("ppl", "exact"), ("ppl", "one_sample"), ("cpl", "exact")])
 def test_the_pair_loss_in_one_pass_equals_each_term_from_its_own_call(method, kl):
-    from labcore.objectives import biased_preference_loss, kl_one_sample, ppl_pair_loss
-    from labcore.online_ppl import online_kl_steps, online_pair_loss
-    from labcore.sac import SquashedGaussianActor
+    from labcore.learn.objectives import biased_preference_loss, kl_one_sample, ppl_pair_loss
+    from labcore.online.contrastive import online_kl_steps, online_pair_loss
+    from labcore.online.sac import SquashedGaussianActor
 
+    # in float64, so that the two orders of summation agree to far below any difference a wrong term would make
+    # (in float32 they differ by a few 1e-7 in the gradient, more or less on another machine or thread count)
     torch.manual_seed(0)
-    actor = SquashedGaussianActor(5, 2, (16,), (-5.0, 2.0))
+    actor = SquashedGaussianActor(5, 2, (16,), (-5.0, 2.0)).double()
     g = torch.Generator().manual_seed(1)
     seg = {f"{k}_{s}": v for s in "ab" for k, v in {"obs": torch.randn(3, 4, 5, generator=g), "act": torch.rand(3, 4, 2, generator=g) * 1.8 - 0.9,
                                                      "label": torch.randn(3, 4, generator=g), "label_mean": torch.randn(3, 4, 2, generator=g),
                                                      "label_std": torch.rand(3, 4, 2, generator=g) + 0.2}.items()}
-    seg["y"] = torch.tensor([1.0, 0.0, 0.5])
+    seg = {k: v.double() for k, v in seg.items()}
+    seg["y"] = torch.tensor([1.0, 0.0, 0.5], dtype=torch.float64)
     cfg = OnlinePreferenceConfig(kl=kl, lookahead=2)
 
     def separate():   # each term from its own forward pass, as written in the module docstring
@@ -679,15 +682,15 @@ def test_the_pair_loss_in_one_pass_equals_each_term_from_its_own_call(method, kl
         loss = loss_fn()
         loss.backward()
         grads.append((loss.item(), torch.cat([p.grad.flatten() for p in actor.parameters()])))
-    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-6)
-    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-5, atol=1e-7)
+    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-12)
+    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-10, atol=1e-13)
 
 
 def test_every_committed_cell_of_the_bpref_protocol_is_current_and_got_its_budget():
     import json
 
-    from labcore.online_study import ONLINE_SCALES, budget_problems
-    from labcore.paths import RESULTS_DIR
+    from labcore.core.paths import RESULTS_DIR
+    from labcore.studies.equal_feedback import ONLINE_SCALES, budget_problems
 
     committed = _committed_cells_current("paper", "online_study_bpref")
     merged = json.loads((RESULTS_DIR / "online_paper_bpref.json").read_text())

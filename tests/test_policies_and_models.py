@@ -3,8 +3,8 @@ import pytest
 import torch
 from scipy.stats import norm
 
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, inference_forward, load_policy, reduce_steps, save_policy
-from labcore.policies import gaussian_log_density, sample_action, scripted_policy
+from labcore.sim.models import GaussianMLPConfig, GaussianMLPPolicy, inference_forward, load_policy, reduce_steps, save_policy
+from labcore.sim.policies import gaussian_log_density, sample_action, scripted_policy
 
 
 def test_gaussian_log_density_against_scipy():
@@ -101,7 +101,7 @@ def lift_obs(eef, cube, width=0.08, finger_speed=0.0):
 
 
 def test_lift_controller_phases_by_hand():
-    from labcore.policies import LiftScripted
+    from labcore.sim.policies import LiftScripted
 
     policy = LiftScripted(noise_std=0.2)
     cube = np.array([0.0, 0.0, 0.82])
@@ -135,7 +135,7 @@ def test_lift_controller_phases_by_hand():
 
 
 def test_lift_controller_lifts_the_cube():
-    from labcore.envs import make_env
+    from labcore.sim.envs import make_env
 
     env = make_env("robosuite/Lift", max_episode_steps=100)
     policy = scripted_policy("robosuite/Lift", 0.0)

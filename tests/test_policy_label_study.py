@@ -9,21 +9,21 @@ import pytest
 import torch
 from scipy import integrate
 
-from labcore import objectives as obj
-from labcore.envs import LAB_METAWORLD_TASKS, make_env
-from labcore.models import GaussianMLPConfig, policy_from_config
-from labcore.oracle import SimulatorSnapshot, discounted_sum, expert_rollout, oracle_values, regret_score
-from labcore import policy_label_study as study
-from labcore.piql import PIQLConfig, advantage_weights, expectile_loss, train_piql
-from labcore.policies import (
+from labcore.data.oracle import SimulatorSnapshot, discounted_sum, expert_rollout, oracle_values, regret_score
+from labcore.learn import objectives as obj
+from labcore.learn.piql import PIQLConfig, advantage_weights, expectile_loss, train_piql
+from labcore.sim.envs import LAB_METAWORLD_TASKS, make_env
+from labcore.sim.models import GaussianMLPConfig, policy_from_config
+from labcore.studies import policy_label as study
+from labcore.sim.policies import (
     UniformMixtureScriptedPolicy, mislocated, mislocation_for, mixture_policy, mixture_policy_of, sample_action, scripted_policy,
     squashed_gaussian_log_density, uniform_mixture_log_density,
 )
-from labcore.replay import replay_states
-from labcore.rollouts import EpisodeJob, PolicySpec, collection_jobs, run_episode, run_jobs
-from labcore.segment_data import SegmentPool, dense_batch, expert_share, grid_segments, preference_targets, sparse_comparisons
-from labcore.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
-from labcore.training import EpisodeTensors
+from labcore.data.segment_data import SegmentPool, dense_batch, expert_share, grid_segments, preference_targets, sparse_comparisons
+from labcore.learn.pair_training import EpisodeTensors
+from labcore.learn.segment_training import METHOD_DEFAULTS, SegmentTrainingConfig, train_on_segments
+from labcore.sim.replay import replay_states
+from labcore.sim.rollouts import EpisodeJob, PolicySpec, collection_jobs, run_episode, run_jobs
 
 
 # --- densities of bounded policies -------------------------------------------------------------
@@ -65,7 +65,7 @@ def test_mixture_policy_records_the_exact_density_of_the_executed_action():
 
 
 def test_the_mislocating_mixture_scores_the_expert_for_moved_objects_exactly():
-    from labcore.policies import MISLOCATION, mislocated
+    from labcore.sim.policies import MISLOCATION, mislocated
 
     policy = UniformMixtureScriptedPolicy("sweep-into-v3", 0.35, distractor="mislocate")
     env = make_env("metaworld/sweep-into-v3", goal=2)
@@ -86,7 +86,7 @@ def test_the_mislocating_mixture_scores_the_expert_for_moved_objects_exactly():
 
 
 def test_each_task_keeps_one_behaviour_family_and_uniform_cells_keep_their_protocol():
-    from labcore.calibration import FAMILIES
+    from labcore.data.calibration import FAMILIES
 
     assert set(study.BEHAVIOUR_FAMILIES) == set(study.PPL_TASKS) | {"Lift"} and set(study.BEHAVIOUR_FAMILIES.values()) <= set(FAMILIES)
     scale = study.SCALES["paper"]
@@ -103,7 +103,7 @@ def test_each_task_keeps_one_behaviour_family_and_uniform_cells_keep_their_proto
 def test_truncated_density_integrates_to_one_and_matches_scipy():
     from scipy.stats import truncnorm
 
-    from labcore.policies import truncated_gaussian_log_density
+    from labcore.sim.policies import truncated_gaussian_log_density
 
     m, s = np.array([0.8]), np.array([0.4])
     q = integrate.quad(lambda a: math.exp(truncated_gaussian_log_density(np.array([a]), m, s)), -1, 1)[0]
@@ -244,7 +244,7 @@ def small_study_data():
     for i, ep in enumerate(episodes):
         ep.episode_id = i
     pool = grid_segments(episodes, 32, 16, None, np.random.default_rng(0))
-    from labcore.behaviour_labels import with_labels
+    from labcore.data.behaviour_labels import with_labels
 
     return episodes, pool, with_labels(EpisodeTensors.from_episodes(episodes), episodes, "identity")[0]
 
@@ -275,7 +275,7 @@ def test_piql_runs_and_counts_its_networks(small_study_data):
 
 
 def test_study_cells_are_resumable_and_damaged_files_recomputed(tmp_path, monkeypatch):
-    from labcore import policy_label_study as study
+    from labcore.studies import policy_label as study
 
     ran, datasets = [], []
     for name in ("bc_cell", "method_cell"):
@@ -312,7 +312,7 @@ def test_study_cells_are_resumable_and_damaged_files_recomputed(tmp_path, monkey
 
 
 def test_learning_rate_warms_up_then_decays():
-    from labcore.segment_training import learning_rate_factor
+    from labcore.learn.segment_training import learning_rate_factor
 
     cfg = SegmentTrainingConfig(steps=110, warmup_steps=10)
     assert learning_rate_factor(0, cfg) == pytest.approx(0.1) and learning_rate_factor(9, cfg) == pytest.approx(1.0)
@@ -322,7 +322,7 @@ def test_learning_rate_warms_up_then_decays():
 
 
 def test_the_difference_interval_is_newcombes_and_stays_open_at_the_ceiling():
-    from labcore.rollouts import wilson_interval
+    from labcore.sim.rollouts import wilson_interval
 
     def entry(successes, n):
         return {"success_rate": successes / n, "ci95": list(wilson_interval(successes, n)), "episodes": n}
@@ -366,7 +366,7 @@ def test_expert_share_averages_the_posteriors_over_each_segment(small_study_data
 
 
 def test_a_run_of_unknown_methods_or_datasets_is_refused_before_anything_runs(tmp_path):
-    from labcore.policy_label_study import run_study
+    from labcore.studies.policy_label import run_study
 
     with pytest.raises(ValueError, match="unknown method"):
         run_study("smoke", cell_dir=tmp_path, storage=tmp_path / "store", methods=["cpl", "sft"])

@@ -2,7 +2,8 @@
 
 import pytest
 
-from labcore import dpo_sweep, precision
+from labcore.core import precision
+from labcore.studies import dpo_cells as dpo_sweep
 
 
 def test_the_default_is_bfloat16_exactly_where_the_cpu_has_bfloat16_units(monkeypatch):
@@ -31,7 +32,7 @@ def test_the_probe_agrees_with_the_cpus_reported_flags():
 
 
 def test_every_cell_records_the_arithmetic_and_a_worker_keeps_the_planners():
-    from labcore.reproduce import SCALES
+    from labcore.studies.dpo_pipeline import SCALES
 
     grid = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke")
     assert {c.config["scale"]["precision"] for c in grid} == {SCALES["smoke"].precision}

@@ -1,6 +1,6 @@
 import pytest
 
-from labcore.profiles import by_profile, current_profile
+from labcore.core.profiles import by_profile, current_profile
 
 
 def test_default_is_lab(monkeypatch):

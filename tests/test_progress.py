@@ -1,8 +1,8 @@
-"""labcore.progress: a text bar when headless (stored notebooks stay readable), widgets otherwise."""
+"""labcore.core.progress: a text bar when headless (stored notebooks stay readable), widgets otherwise."""
 
 import tqdm.std
 
-from labcore import progress
+from labcore.core import progress
 
 
 def test_headless_bars_are_text_with_few_updates(monkeypatch):

@@ -2,8 +2,8 @@
 
 import re
 
-from labcore.paths import REPO_ROOT
-from labcore.setup_check import recorded_minutes
+from labcore.core.paths import REPO_ROOT
+from labcore.course.setup_check import recorded_minutes
 
 
 def test_the_readme_states_each_lessons_recorded_time():

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labcore.envs import EnvSpec, make_env, set_goal
-from labcore.policies import sample_action, scripted_policy
-from labcore.reset_cache import MetaWorldResetCache, reset_key
+from labcore.sim.envs import EnvSpec, make_env, set_goal
+from labcore.sim.policies import sample_action, scripted_policy
+from labcore.sim.reset_cache import MetaWorldResetCache, reset_key
 
 TASKS = ("bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3",
          "reach-v3", "drawer-close-v3", "peg-insert-side-v3")

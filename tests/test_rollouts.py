@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from labcore.envs import EnvSpec, make_env_from_spec
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy, policy_from_config
-from labcore.policies import gaussian_log_density, mixture_policy, sample_action, scripted_policy
-from labcore.rollouts import EpisodeJob, run_episode
+from labcore.sim.envs import EnvSpec, make_env_from_spec
+from labcore.sim.models import GaussianMLPConfig, GaussianMLPPolicy, policy_from_config
+from labcore.sim.policies import gaussian_log_density, mixture_policy, sample_action, scripted_policy
+from labcore.sim.rollouts import EpisodeJob, run_episode
 
 
 def plain_episode(env, policy, job):
@@ -65,7 +65,7 @@ def test_fast_episode_loop_grows_past_an_announced_length_that_is_too_short():
 
 
 def test_a_meta_world_environment_retargeted_across_benchmark_seeds_runs_the_same_episodes():
-    from labcore.envs import set_goal
+    from labcore.sim.envs import set_goal
 
     spec = EnvSpec("metaworld/door-open-v3", goal=5, benchmark_seed=3, max_episode_steps=40)
     reused = make_env_from_spec(EnvSpec(spec.env_id, goal=1, benchmark_seed=0, max_episode_steps=40))
@@ -78,7 +78,7 @@ def test_a_meta_world_environment_retargeted_across_benchmark_seeds_runs_the_sam
 
 
 def _saved_policy(tmp_path, bounded=False):
-    from labcore.models import save_policy
+    from labcore.sim.models import save_policy
 
     return str(save_policy(_mlp(bounded), tmp_path / "policy.pt"))
 
@@ -86,8 +86,8 @@ def _saved_policy(tmp_path, bounded=False):
 @pytest.mark.parametrize("bounded", [False, True])
 def test_lockstep_evaluation_is_the_batched_policy_stepped_in_each_environment(tmp_path, bounded):
     """Each side-by-side episode equals a plain loop that asks the policy for the whole batch's means."""
-    from labcore.models import load_policy
-    from labcore.rollouts import evaluation_jobs, run_lockstep
+    from labcore.sim.models import load_policy
+    from labcore.sim.rollouts import evaluation_jobs, run_lockstep
 
     policy = load_policy(_saved_policy(tmp_path, bounded))
     jobs = evaluation_jobs("metaworld/button-press-v3", 1, 4, max_episode_steps=30)
@@ -106,7 +106,7 @@ def test_lockstep_evaluation_is_the_batched_policy_stepped_in_each_environment(t
 
 
 def test_lockstep_evaluation_does_not_depend_on_the_number_of_workers(tmp_path):
-    from labcore.rollouts import PolicySpec, evaluation_jobs, run_jobs
+    from labcore.sim.rollouts import PolicySpec, evaluation_jobs, run_jobs
 
     jobs = evaluation_jobs("metaworld/button-press-v3", 2, 7, max_episode_steps=25)
     spec = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
@@ -117,7 +117,7 @@ def test_lockstep_evaluation_does_not_depend_on_the_number_of_workers(tmp_path):
         np.testing.assert_array_equal(a.observations, b.observations)
     # lockstep=1 turns side-by-side stepping off: every episode is run_episode's, reproducible on its own
     singles = run_jobs(jobs, [spec], workers=1, progress=False, lockstep=1)
-    from labcore.models import load_policy
+    from labcore.sim.models import load_policy
 
     policy = load_policy(spec.checkpoint)
     for a, job in zip(singles, jobs):
@@ -125,9 +125,9 @@ def test_lockstep_evaluation_does_not_depend_on_the_number_of_workers(tmp_path):
 
 
 def test_side_by_side_groups_of_four_or_more_give_the_same_episodes_whatever_their_size(tmp_path):
-    """What :data:`labcore.rollouts.LOCKSTEP_ENVS` relies on: a batched forward pass gives each row the same bits for
+    """What :data:`labcore.sim.rollouts.LOCKSTEP_ENVS` relies on: a batched forward pass gives each row the same bits for
     any batch of at least four rows (torch's CPU kernels here), so groups of 5, 10 or 20 run the same episodes."""
-    from labcore.rollouts import PolicySpec, evaluation_jobs, run_jobs
+    from labcore.sim.rollouts import PolicySpec, evaluation_jobs, run_jobs
 
     jobs = evaluation_jobs("metaworld/button-press-v3", 1, 20, max_episode_steps=25)
     spec = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
@@ -141,7 +141,7 @@ def test_side_by_side_groups_of_four_or_more_give_the_same_episodes_whatever_the
 def test_rerun_jobs_gives_back_the_wanted_episodes_of_a_whole_run_bit_for_bit(tmp_path):
     """Replaying two rollouts of a run (notebook 06's pair) must give the run's own episodes, also when they sit in
     groups of different sizes (here 10 and 3), and must refuse an index outside the run."""
-    from labcore.rollouts import LOCKSTEP_ENVS, PolicySpec, collection_jobs, rerun_jobs, run_jobs
+    from labcore.sim.rollouts import LOCKSTEP_ENVS, PolicySpec, collection_jobs, rerun_jobs, run_jobs
 
     jobs = collection_jobs("metaworld/button-press-v3", LOCKSTEP_ENVS + 3, seed=4, max_episode_steps=20)
     spec = PolicySpec("checkpoint", None, _saved_policy(tmp_path))
@@ -157,8 +157,8 @@ def test_rerun_jobs_gives_back_the_wanted_episodes_of_a_whole_run_bit_for_bit(tm
 def test_lockstep_collection_draws_each_episodes_noise_from_its_own_seed(tmp_path):
     """Sampling side by side: each episode's noise is its own generator's, in run_episode's order, so the executed
     actions are the recorded means plus that noise, and the labels are the Gaussian densities of the samples."""
-    from labcore.models import load_policy
-    from labcore.rollouts import collection_jobs, run_lockstep
+    from labcore.sim.models import load_policy
+    from labcore.sim.rollouts import collection_jobs, run_lockstep
 
     policy = load_policy(_saved_policy(tmp_path))
     jobs = collection_jobs("metaworld/button-press-v3", 3, seed=5, max_episode_steps=20)

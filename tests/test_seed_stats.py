@@ -2,8 +2,8 @@
 
 import pytest
 
-from labcore.online_study import seed_level, summarise
-from labcore.seed_stats import area_under_curve
+from labcore.core.seed_stats import area_under_curve
+from labcore.studies.equal_feedback import seed_level, summarise
 
 
 def test_area_under_a_curve_by_hand():

@@ -1,10 +1,10 @@
-"""labcore.setup_check: pins read from environment.txt, mismatches reported, missing packages named with the fix."""
+"""labcore.course.setup_check: pins read from environment.txt, mismatches reported, missing packages named with the fix."""
 
 from importlib import metadata
 
 import pytest
 
-from labcore import setup_check
+from labcore.course import setup_check
 
 
 def test_pins_are_read_with_extras_and_comments(tmp_path):

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from labcore import sweep_check
-from labcore.sweep import Cell, Sweep, content_hash, exact_fingerprint, fingerprint_matches, resolve_hashes, result_fingerprint, run_sweep
+from labcore.sweep import check as sweep_check
+from labcore.sweep.runner import Cell, Sweep, content_hash, exact_fingerprint, fingerprint_matches, resolve_hashes, result_fingerprint, run_sweep
 
 sys.path.insert(0, str(Path(__file__).parent))
 from local_ray import LocalRayCluster  # noqa: E402
@@ -61,7 +61,7 @@ def test_every_cell_runs_with_its_thread_pools_fixed_and_says_so(tmp_path):
     import torch
     from threadpoolctl import threadpool_info
 
-    from labcore.sweep import CELL_THREADS
+    from labcore.sweep.runner import CELL_THREADS
 
     before = torch.get_num_threads()
     cells = sweep_check.cells(draws=2, n=10)
@@ -247,7 +247,7 @@ def test_legacy_or_damaged_inputs_remade_differently_still_send_their_readers_ba
 
 
 def test_a_stale_input_makes_what_reads_it_stale_too(tmp_path):
-    cells = sweep_check.cells(draws=1, n=10) + [Cell("report", "labcore.sweep_check:total_cell", {"of": "total"}, inputs=("total",))]
+    cells = sweep_check.cells(draws=1, n=10) + [Cell("report", "labcore.sweep.check:total_cell", {"of": "total"}, inputs=("total",))]
     sweep = Sweep(cells, tmp_path / "run")
     run_sweep(cells[:2], tmp_path / "run", progress=False)
     report_file = sweep.path(sweep.by_key["report"])
@@ -274,7 +274,7 @@ def ray_cluster():
 
 
 def test_the_local_cluster_runs_on_loopback_addresses_only(ray_cluster):
-    from labcore.sweep import ray_module
+    from labcore.sweep.runner import ray_module
 
     ray = ray_module()
     ray.init(address=ray_cluster.address, log_to_driver=False, configure_logging=False)
@@ -311,7 +311,7 @@ def test_the_metaworld_dpo_sweep_on_ray_equals_the_in_process_run(ray_cluster, t
     process with all its threads and on a two-node cluster with one CPU a task."""
     import torch
 
-    from labcore import dpo_sweep
+    from labcore.studies import dpo_cells as dpo_sweep
 
     env_id = "metaworld/bin-picking-v3"
     cells = dpo_sweep.cells("metaworld-dpo", env_id, "smoke")
@@ -332,7 +332,7 @@ def test_the_metaworld_dpo_sweep_on_ray_equals_the_in_process_run(ray_cluster, t
 
 
 def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
-    from labcore import policy_label_study as study
+    from labcore.studies import policy_label as study
 
     scale = study.SCALES["smoke"]
     kwargs = dict(progress=False, scale=scale, methods=("bc",))  # data and BC cells: the artefacts travel between nodes
@@ -353,8 +353,8 @@ def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
 
 DRIVER = textwrap.dedent("""
     import sys
-    from labcore import sweep_check
-    from labcore.sweep import run_sweep
+    from labcore.sweep import check as sweep_check
+    from labcore.sweep.runner import run_sweep
     out, notes, address, sleep_s = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
     report = run_sweep(sweep_check.cells(draws=4, n=100, sleep_s=sleep_s, note_dir=notes), out, ray_address=address, retries=1,
                        progress=False)
@@ -363,7 +363,7 @@ DRIVER = textwrap.dedent("""
 
 
 def _driver(tmp_path: Path, address: str, sleep_s: float) -> subprocess.Popen:
-    from labcore.sweep import RAY_ENV
+    from labcore.sweep.runner import RAY_ENV
 
     env = dict(os.environ, **RAY_ENV)
     return subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path / "run"), str(tmp_path / "notes"), address, str(sleep_s)],
@@ -438,8 +438,8 @@ def test_the_sweep_command_runs_resumes_and_writes_the_merge(tmp_path, capsys):
 def test_episodes_saved_as_arrays_come_back_exactly(tmp_path):
     import numpy as np
 
-    from labcore.episode_arrays import load_episodes, save_episodes
-    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+    from labcore.sim.episode_arrays import load_episodes, save_episodes
+    from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
     episodes = run_jobs(collection_jobs("metaworld/door-open-v3", 2, 3, max_episode_steps=20), [PolicySpec("mixture", 0.1, epsilon=0.3)], 1,
                         "episodes", False)
@@ -455,10 +455,10 @@ def test_episodes_saved_as_arrays_come_back_exactly(tmp_path):
 
 
 def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
-    from labcore import dpo_sweep
-    from labcore.reproduce import reproduce_metaworld_dpo
+    from labcore.studies import dpo_cells as dpo_sweep
+    from labcore.studies.dpo_pipeline import reproduce_metaworld_dpo
 
-    from labcore.sweep import CELL_THREADS, cell_threads
+    from labcore.sweep.runner import CELL_THREADS, cell_threads
 
     # in bfloat16 whatever the machine chose: the precision check below examines a bfloat16 sweep
     with cell_threads(CELL_THREADS):  # the threads a cell runs with

@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from labcore.envs import EnvSpec, make_env_from_spec
-from labcore.labels import SegmentPairs, Teacher
-from labcore.policies import scripted_policy
-from labcore.replay import rollout_with_poses
-from labcore.rollouts import EpisodeJob
-from labcore.teacher_panel import TeacherPanel, agreement, labels_of, read_labels, scripted_labels
+from labcore.data.labels import SegmentPairs, Teacher
+from labcore.online.teacher_panel import TeacherPanel, agreement, labels_of, read_labels, scripted_labels
+from labcore.sim.envs import EnvSpec, make_env_from_spec
+from labcore.sim.policies import scripted_policy
+from labcore.sim.replay import rollout_with_poses
+from labcore.sim.rollouts import EpisodeJob
 
 PAIRS = SegmentPairs(episode=np.array([[0, 1], [1, 2], [2, 0], [0, 2]]), start=np.array([[0, 5], [3, 3], [10, 0], [2, 2]]), length=8,
                      rewards=np.array([[np.full(8, 2.0), np.full(8, 1.0)], [np.full(8, 0.0), np.full(8, 3.0)],
@@ -101,9 +101,9 @@ def test_the_panel_shows_both_segments_in_one_rerun_recording(tmp_path):
 def test_an_online_run_learns_from_the_panels_answers(tmp_path):
     import torch
 
-    from labcore.online_ppl import OnlinePreferenceConfig
-    from labcore.sac import SquashedGaussianActor
-    from labcore.teacher_panel import PanelOnlineRun
+    from labcore.online.contrastive import OnlinePreferenceConfig
+    from labcore.online.sac import SquashedGaussianActor
+    from labcore.online.teacher_panel import PanelOnlineRun
 
     cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=4, queries_per_round=3, updates_per_round=4,
                                  batch_size=4, hidden=(16,))
@@ -135,9 +135,9 @@ def test_an_online_run_learns_from_the_panels_answers(tmp_path):
 def test_a_restarted_online_panel_run_replays_the_answered_rounds(tmp_path):
     import torch
 
-    from labcore.online_ppl import OnlinePreferenceConfig
-    from labcore.sac import SquashedGaussianActor
-    from labcore.teacher_panel import PanelOnlineRun, click_for
+    from labcore.online.contrastive import OnlinePreferenceConfig
+    from labcore.online.sac import SquashedGaussianActor
+    from labcore.online.teacher_panel import PanelOnlineRun, click_for
 
     cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, episodes_per_round=2, queries_per_round=2, updates_per_round=3,
                                  batch_size=4, hidden=(16,))
@@ -157,7 +157,7 @@ def test_a_restarted_online_panel_run_replays_the_answered_rounds(tmp_path):
 
 
 def reach_twins(actor, starts, steps, seed):
-    from labcore.teacher_panel import play_from
+    from labcore.online.teacher_panel import play_from
 
     episodes = []
     for k in range(starts):
@@ -171,8 +171,8 @@ def reach_twins(actor, starts, steps, seed):
 def test_same_start_pairs_are_distinct_twin_queries():
     import torch
 
-    from labcore.sac import SquashedGaussianActor
-    from labcore.teacher_panel import same_start_pairs
+    from labcore.online.sac import SquashedGaussianActor
+    from labcore.online.teacher_panel import same_start_pairs
 
     torch.manual_seed(0)
     episodes = reach_twins(SquashedGaussianActor(39, 4, (16,), (-5.0, 2.0)), starts=3, steps=20, seed=0)
@@ -209,10 +209,10 @@ def test_a_policy_trained_on_inverted_answers_ends_worse_than_on_good_ones(tmp_p
     on the same twin queries of the lab's own reach episodes; offline PPL from the same start on each set of answers."""
     import torch
 
-    from labcore.online import GoalEnvironments, evaluate_actor
-    from labcore.online_ppl import OnlinePreferenceConfig
-    from labcore.sac import SquashedGaussianActor
-    from labcore.teacher_panel import click_for, same_start_pairs, train_on_answers
+    from labcore.online.common import GoalEnvironments, evaluate_actor
+    from labcore.online.contrastive import OnlinePreferenceConfig
+    from labcore.online.sac import SquashedGaussianActor
+    from labcore.online.teacher_panel import click_for, same_start_pairs, train_on_answers
 
     steps, segment = 100, 25
     cfg = OnlinePreferenceConfig(max_episode_steps=steps, segment=segment, batch_size=32, hidden=(64, 64))
@@ -236,9 +236,9 @@ def test_a_policy_trained_on_inverted_answers_ends_worse_than_on_good_ones(tmp_p
 def test_training_on_answers_lowers_their_loss_and_ignores_unanswered_records(tmp_path):
     import torch
 
-    from labcore.online_ppl import OnlinePreferenceConfig
-    from labcore.sac import SquashedGaussianActor
-    from labcore.teacher_panel import answers_loss, new_labels_record, same_start_pairs, train_on_answers
+    from labcore.online.contrastive import OnlinePreferenceConfig
+    from labcore.online.sac import SquashedGaussianActor
+    from labcore.online.teacher_panel import answers_loss, new_labels_record, same_start_pairs, train_on_answers
 
     cfg = OnlinePreferenceConfig(max_episode_steps=20, segment=10, batch_size=8, hidden=(16,))
     torch.manual_seed(0)

@@ -39,7 +39,7 @@ def test_dpop_stops_where_the_preferred_likelihood_would_fall():
 
 
 def test_torch_descent_with_the_library_loss_matches_the_exact_numpy_run():
-    from labcore import objectives as obj
+    from labcore.learn import objectives as obj
     from labcore.toy.gaussian_dpo import descend_1d_with_loss, dpo_gradient_descent_1d
 
     setting = dict(a_w=0.1, a_l=-0.1, mu_ref=0.0, sigma=float(np.exp(-1)), lr=0.01, steps=300)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from labcore.labels import report_rule_pairs
-from labcore.models import GaussianMLPConfig, GaussianMLPPolicy
-from labcore.rlhf import RLHFConfig, rwr_finetune, train_reward_model
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
-from labcore.training import METHODS, EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.data.labels import report_rule_pairs
+from labcore.learn.pair_training import METHODS, EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.learn.rlhf import RLHFConfig, rwr_finetune, train_reward_model
+from labcore.sim.models import GaussianMLPConfig, GaussianMLPPolicy
+from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_reward_model_learns_the_preferences_and_rwr_runs(small_data):
 
 
 def test_a_reward_model_fitted_in_bfloat16_matches_float32_and_learns(small_data):
-    from labcore.rlhf import RewardModel
+    from labcore.learn.rlhf import RewardModel
 
     eps, pairs, data, reference = small_data
     torch.manual_seed(0)
@@ -143,7 +143,7 @@ def test_windows_are_derived_and_must_be_contiguous():
 
 
 def test_gather_windows_cuts_each_row():
-    from labcore.training import gather_windows
+    from labcore.learn.pair_training import gather_windows
 
     x = torch.arange(2 * 6).reshape(2, 6)  # [N=2, T=6]
     out = gather_windows(x, torch.tensor([1, 0]), torch.tensor([2, 4]), 3)
@@ -152,8 +152,8 @@ def test_gather_windows_cuts_each_row():
 
 def test_ppl_counts_discounts_from_the_segment_start(small_data):
     """The trainer's PPL loss on windows equals ppl_loss on the hand-cut segments (segment-relative t)."""
-    from labcore import objectives as obj
-    from labcore.training import pair_losses
+    from labcore.learn import objectives as obj
+    from labcore.learn.pair_training import pair_losses
 
     eps, _, data, reference = small_data
     T = data.obs.shape[1]
@@ -177,7 +177,7 @@ def test_ppl_counts_discounts_from_the_segment_start(small_data):
 
 
 def test_checkpoints_are_written_during_training(small_data, tmp_path):
-    from labcore.models import load_policy
+    from labcore.sim.models import load_policy
 
     eps, pairs, data, reference = small_data
     index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])
@@ -192,7 +192,7 @@ def test_checkpoints_are_written_during_training(small_data, tmp_path):
 
 
 def test_bc_on_executed_actions_uses_what_a_label_free_dataset_holds(small_data):
-    from labcore.bc import demonstration_arrays
+    from labcore.learn.bc import demonstration_arrays
 
     eps = small_data[0]
     obs, targets = demonstration_arrays(eps, successful_only=False, target="executed_action")
@@ -205,7 +205,7 @@ def test_bc_on_executed_actions_uses_what_a_label_free_dataset_holds(small_data)
 
 def test_ppo_update_moves_the_mean_towards_rewarded_actions():
     """A one-step bandit in disguise: reward = first action coordinate; PPO must raise the mean's first coordinate."""
-    from labcore.ppo import PPOConfig, ValueNet, ppo_update
+    from labcore.learn.ppo import PPOConfig, ValueNet, ppo_update
 
     torch.manual_seed(0)
     policy = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=3, act_dim=2, hidden=(16,)))
@@ -228,8 +228,8 @@ def test_ppo_update_moves_the_mean_towards_rewarded_actions():
 
 
 def test_ppo_finetune_runs_on_a_real_environment():
-    from labcore.ppo import PPOConfig, ppo_finetune
-    from labcore.rlhf import RewardModel
+    from labcore.learn.ppo import PPOConfig, ppo_finetune
+    from labcore.learn.rlhf import RewardModel
 
     torch.manual_seed(0)
     reference = GaussianMLPPolicy(GaussianMLPConfig(obs_dim=4, act_dim=2, hidden=(16,)))
@@ -244,7 +244,7 @@ def test_ppo_finetune_runs_on_a_real_environment():
 
 def test_ppl_study_smoke(tmp_path):
     from labcore.__main__ import main
-    from labcore.ppl_study import DATASETS, STUDY_METHODS
+    from labcore.studies.return_label import DATASETS, STUDY_METHODS
 
     out = tmp_path / "study.json"
     assert main(["reproduce", "ppl-metaworld", "--profile", "smoke", "--out", str(out)]) == 0
@@ -260,14 +260,14 @@ def test_ppl_study_smoke(tmp_path):
 
 
 def test_ppl_study_names_a_missing_calibration():
-    from labcore.ppl_study import run_ppl_study
+    from labcore.studies.return_label import run_ppl_study
 
     with pytest.raises(FileNotFoundError, match="labcore calibrate"):
         run_ppl_study("smoke", tasks=("plate-slide-v3",))
 
 
 def test_bfloat16_forward_matches_float32_and_trains(small_data):
-    from labcore.training import bfloat16_mean
+    from labcore.learn.pair_training import bfloat16_mean
 
     eps, pairs, data, reference = small_data
     obs = data.obs[:3]
@@ -282,7 +282,7 @@ def test_bfloat16_forward_matches_float32_and_trains(small_data):
 
 
 def test_a_custom_loss_drives_the_same_trainer(small_data):
-    from labcore import objectives as obj
+    from labcore.learn import objectives as obj
 
     eps, pairs, data, reference = small_data
     index = PairIndex.from_pairs(pairs, eps, data.obs.shape[1])

@@ -11,8 +11,8 @@ from labcore.viz import plots  # noqa: E402
 
 
 def test_every_method_key_of_the_lab_has_a_name_and_a_colour():
-    from labcore.policy_label_study import METHODS, RETURN_CONTRASTS
-    from labcore.reproduce import PREFERENCE_METHODS
+    from labcore.studies.dpo_pipeline import PREFERENCE_METHODS
+    from labcore.studies.policy_label import METHODS, RETURN_CONTRASTS
 
     keys = set(METHODS) | set(RETURN_CONTRASTS) | set(PREFERENCE_METHODS) | {"rlhf_rwr", "rlhf_ppo"}
     assert keys <= set(plots.METHOD_NAMES) and keys <= set(plots.METHOD_COLOURS)
@@ -40,9 +40,9 @@ def test_still_frame_grid_writes_a_jpeg(tmp_path):
 
 @pytest.mark.parametrize("profile, saved", [("lab", True), ("smoke", False), ("paper", False)])
 def test_show_still_frames_keeps_the_committed_stills_to_the_lab_run(tmp_path, monkeypatch, profile, saved):
-    import labcore.paths
+    import labcore.core.paths
 
-    monkeypatch.setattr(labcore.paths, "ASSETS_DIR", tmp_path)
+    monkeypatch.setattr(labcore.core.paths, "ASSETS_DIR", tmp_path)
     monkeypatch.setenv("LAB_PROFILE", profile)
     frames = {"a": [np.zeros((8, 8, 3), np.uint8)] * 2}
     assert plots.show_still_frames(frames, [0, 5], "grid", "grid.jpg") is None, "a cell ending in it shows no bytes"

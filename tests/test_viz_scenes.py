@@ -7,10 +7,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from labcore.envs import EnvSpec, make_env, make_env_from_spec, mujoco_handles, visual_geom_groups
-from labcore.replay import (ReplayMismatchError, log_rollout, record_comparison, record_pair, record_rollouts, resimulate,
+from labcore.sim.envs import EnvSpec, make_env, make_env_from_spec, mujoco_handles, visual_geom_groups
+from labcore.sim.replay import (ReplayMismatchError, log_rollout, record_comparison, record_pair, record_rollouts, resimulate,
                             rollout_with_poses)
-from labcore.rollouts import EpisodeJob, PolicySpec
+from labcore.sim.rollouts import EpisodeJob, PolicySpec
 from labcore.viz import rerun_scene as rs
 from labcore.viz.meshcat_scene import Y_TO_Z, external_references, rollout_html
 from labcore.viz.mujoco_geometry import body_names, geom_colour, quat_wxyz_to_xyzw, scene_parts, visual_geoms, visual_sites
@@ -214,7 +214,7 @@ def meshcat_commands(html):
 def test_meshcat_page_holds_the_scene_and_is_offline(env_id):
     env = make_env(env_id, max_episode_steps=5)
     job = EpisodeJob(EnvSpec(env_id, max_episode_steps=5), seed=3)
-    from labcore.policies import scripted_policy
+    from labcore.sim.policies import scripted_policy
 
     rollout = rollout_with_poses(env, scripted_policy(env_id, 0.1), job)
     model, _ = mujoco_handles(env)
@@ -236,8 +236,8 @@ def test_meshcat_page_holds_the_scene_and_is_offline(env_id):
 def test_preference_pair_segments_are_aligned_and_labelled(tmp_path):
     import torch
 
-    from labcore.models import GaussianMLPPolicy
-    from labcore.policies import scripted_policy
+    from labcore.sim.models import GaussianMLPPolicy
+    from labcore.sim.policies import scripted_policy
 
     env_id = "metaworld/bin-picking-v3"
     env = make_env(env_id, max_episode_steps=30)
@@ -274,7 +274,7 @@ def test_preference_pair_segments_are_aligned_and_labelled(tmp_path):
 def test_resimulation_refuses_an_episode_it_cannot_reproduce():
     env_id = "dmc/point_mass-easy"
     spec = EnvSpec(env_id, goal=0, max_episode_steps=20)
-    from labcore.policies import scripted_policy
+    from labcore.sim.policies import scripted_policy
 
     rollout = rollout_with_poses(make_env_from_spec(spec), scripted_policy(env_id, 0.2), EpisodeJob(spec, seed=4))
     again = resimulate(rollout.episode)
@@ -287,7 +287,7 @@ def test_resimulation_refuses_an_episode_it_cannot_reproduce():
 def test_method_comparison_side_by_side(tmp_path):
     import torch
 
-    from labcore.models import GaussianMLPPolicy, save_policy
+    from labcore.sim.models import GaussianMLPPolicy, save_policy
 
     torch.manual_seed(0)
     a = save_policy(GaussianMLPPolicy(), tmp_path / "a.pt")
@@ -305,8 +305,8 @@ def test_action_mean_series_is_a_policys_own_mean_on_its_rollout_and_anothers_me
     is that policy's forward pass at those states, unclipped."""
     import torch
 
-    from labcore.models import GaussianMLPPolicy, save_policy
-    from labcore.replay import action_mean_series
+    from labcore.sim.models import GaussianMLPPolicy, save_policy
+    from labcore.sim.replay import action_mean_series
 
     torch.manual_seed(1)
     own, other = GaussianMLPPolicy(), GaussianMLPPolicy()
@@ -337,7 +337,7 @@ def test_record_command(tmp_path, capsys):
 
 
 def test_logging_overhead_benchmark_runs(tmp_path):
-    from labcore.replay import logging_overhead
+    from labcore.sim.replay import logging_overhead
 
     result = logging_overhead("dmc/point_mass-easy", steps=5, repeats=2, out_dir=tmp_path)
     assert set(result["median_s"]) == {"plain", "capture", "capture_and_rerun"}
@@ -346,8 +346,8 @@ def test_logging_overhead_benchmark_runs(tmp_path):
 
 
 def test_still_frames_are_images_of_the_episode():
-    from labcore.policies import scripted_policy
-    from labcore.replay import still_frames
+    from labcore.sim.policies import scripted_policy
+    from labcore.sim.replay import still_frames
 
     spec = EnvSpec("dmc/point_mass-easy", max_episode_steps=6)
     episode = rollout_with_poses(make_env_from_spec(spec), scripted_policy(spec.env_id, 0.1), EpisodeJob(spec, seed=2)).episode
@@ -397,7 +397,7 @@ def test_rerun_blueprint_has_one_plot_per_kind_of_series_and_a_framed_scene():
 def test_an_unanswered_query_shows_the_scenes_the_target_and_the_clock_but_no_outcome(tmp_path):
     """What the teacher panel records: both scenes with reach's target, the step and the time; no reward, success, action
     or log-probability series, and no returns in the text (a student could copy the answer from them)."""
-    from labcore.policies import scripted_policy
+    from labcore.sim.policies import scripted_policy
 
     env_id = "metaworld/reach-v3"
     episodes = []

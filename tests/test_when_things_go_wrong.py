@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from labcore.__main__ import main
-from labcore.datasets import DatasetError, PreferencePair, load_dataset, save_dataset
-from labcore.models import GaussianMLPConfig, load_policy, policy_from_config, save_policy
-from labcore.parallel import map_in_workers
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+from labcore.core.parallel import map_in_workers
+from labcore.data.datasets import DatasetError, PreferencePair, load_dataset, save_dataset
+from labcore.sim.models import GaussianMLPConfig, load_policy, policy_from_config, save_policy
+from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "metaworld/bin-picking-v3"
@@ -109,9 +109,9 @@ def test_an_interrupt_stops_a_parallel_collection_and_writes_nothing(tmp_path, h
 def test_collect_refuses_an_existing_output_before_any_work(tmp_path, capsys, monkeypatch):
     out = tmp_path / "demos-v0"
     out.mkdir()
-    import labcore.rollouts
+    import labcore.sim.rollouts
 
-    monkeypatch.setattr(labcore.rollouts, "run_jobs", lambda *a, **k: pytest.fail("collected although --out exists"))
+    monkeypatch.setattr(labcore.sim.rollouts, "run_jobs", lambda *a, **k: pytest.fail("collected although --out exists"))
     assert main(["collect", "--env", ENV, "--policy", "scripted", "--episodes", "3", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["collect", "--env", ENV, "--policy", "scripted", "--episodes", "3", "--out", str(tmp_path / "demos")]) == 2
@@ -216,7 +216,7 @@ def test_a_bad_checkpoint_is_refused_with_one_clear_error_and_never_run(tmp_path
 
 
 def test_a_damaged_calibration_file_names_itself(tmp_path, monkeypatch):
-    import labcore.policy_label_study as study
+    import labcore.studies.policy_label as study
 
     (tmp_path / "mixture_calibration_bin-picking-v3.json").write_text("{oops")
     monkeypatch.setattr(study, "RESULTS_DIR", tmp_path)
@@ -242,8 +242,8 @@ def test_a_checkpoint_retrained_to_the_same_path_is_not_served_from_a_stale_cach
 
 _BC_IN_A_FRESH_PROCESS = """
 import hashlib, sys
-from labcore.bc import BCConfig, train_bc
-from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+from labcore.learn.bc import BCConfig, train_bc
+from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
 eps = run_jobs(collection_jobs("dmc/point_mass-easy", 4, seed=0, max_episode_steps=30), [PolicySpec("scripted", 0.1)], workers=1, progress=False)
 policy, _ = train_bc(eps, BCConfig(epochs=3, batch_size=32, successful_only=False, seed=5), progress=False)
 print(hashlib.sha256(b"".join(t.detach().numpy().tobytes() for t in policy.state_dict().values())).hexdigest())

@@ -8,12 +8,12 @@ others stay, with the commands that made them.)
 
 A preference method can only show what its labels add on a task where BC, the
 start of every method, does not already succeed. For each task and each
-behaviour family of :class:`labcore.policies.UniformMixtureScriptedPolicy`
+behaviour family of :class:`labcore.sim.policies.UniformMixtureScriptedPolicy`
 (``uniform``, ``reverse``, ``mislocate``) at the level that gives about 50%
 success (the committed calibration where there is one, else ``FIXED_LEVELS``;
 the heterogeneous dataset alternates the 20% and the 50% levels), this runs
 exactly the PPL study's paper-profile stages for a dataset
-(:mod:`labcore.policy_label_study`: the same episode jobs, from benchmark
+(:mod:`labcore.studies.policy_label`: the same episode jobs, from benchmark
 seeds 1000 and up, and BC) and evaluates the clone on the 50 goals of
 evaluation seed 0 (deterministic actions). It prints, per row, the data's
 success and the clone's.
@@ -48,12 +48,12 @@ ROWS = {
     "sweep-into-v3": ("uniform", "mislocate"),
     "Lift": ("uniform", "mislocate"),
 }
-"""Tasks and the distractors measured on each; ``Lift`` (Robosuite) at the sizes of ``labcore.lift.LABEL_STUDY_SCALES``."""
+"""Tasks and the distractors measured on each; ``Lift`` (Robosuite) at the sizes of ``labcore.studies.lift.LABEL_STUDY_SCALES``."""
 
 
 def level_for(task: str, distractor: str, target: str = "0.5") -> tuple[float, str]:
     """The level of ``distractor`` on ``task`` for data success ``target`` (``"0.5"`` or ``"0.2"``) and where it came from."""
-    from labcore.paths import RESULTS_DIR
+    from labcore.core.paths import RESULTS_DIR
 
     if (task, distractor) in FIXED_LEVELS:
         if target != "0.5":
@@ -70,13 +70,13 @@ def measure(task: str, distractor: str, workers: int | None, progress: bool, dat
 
     import numpy as np
 
-    from labcore.calibration import MIXTURE_STD
-    from labcore.policies import LIFT_TASK
-    from labcore.policy_label_study import SCALES, env_id_of, evaluate_policy, train_reference
-    from labcore.rollouts import PolicySpec, collection_jobs, run_jobs
+    from labcore.data.calibration import MIXTURE_STD
+    from labcore.sim.policies import LIFT_TASK
+    from labcore.sim.rollouts import PolicySpec, collection_jobs, run_jobs
+    from labcore.studies.policy_label import SCALES, env_id_of, evaluate_policy, train_reference
 
     if task == LIFT_TASK:
-        from labcore.lift import LABEL_STUDY_SCALES
+        from labcore.studies.lift import LABEL_STUDY_SCALES
 
         scale = LABEL_STUDY_SCALES["paper"]
     else:
@@ -127,8 +127,8 @@ def with_intervals(row: dict) -> dict:
     to read when a clone's outcome depends on its seed."""
     import numpy as np
 
-    from labcore.seed_stats import seed_interval
-    from labcore.rollouts import wilson_interval
+    from labcore.core.seed_stats import seed_interval
+    from labcore.sim.rollouts import wilson_interval
 
     rates, n = row["bc_success_by_seed"], row["bc_episodes_per_seed"]
     out = dict(row, bc_success=float(np.mean(rates)),
@@ -149,7 +149,7 @@ def row_key(row: dict) -> tuple:
 
 
 def main() -> None:
-    from labcore.atomic import write_json_atomic
+    from labcore.core.atomic import write_json_atomic
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(ROWS), choices=list(ROWS))

@@ -14,11 +14,11 @@ validation and four ``.item()`` calls per pair, the gradient norm read out per
 minibatch); its per-epoch diagnostics, validation and evaluation are left out,
 which flatters it. labcore caches the reference once and evaluates all 64
 segments of a minibatch in one pass, in float32 and with the forward pass in
-bfloat16 (``precision="bfloat16"``, :func:`labcore.training.bfloat16_mean`; it
+bfloat16 (``precision="bfloat16"``, :func:`labcore.learn.pair_training.bfloat16_mean`; it
 pays off only on CPUs with bfloat16 matrix units, and is many times slower where
 bfloat16 is emulated). It prints both, and which of them the pipeline's default
-(:func:`labcore.precision.machine_precision`) picks on this machine. All run in one process with the same
-allocator settings (:func:`labcore.allocator.keep_freed_memory`) and after the
+(:func:`labcore.core.precision.machine_precision`) picks on this machine. All run in one process with the same
+allocator settings (:func:`labcore.core.allocator.keep_freed_memory`) and after the
 same warm-up, and are repeated, interleaved; the medians are reported.
 """
 
@@ -31,10 +31,10 @@ from dataclasses import replace
 
 import torch
 
-from labcore.allocator import keep_freed_memory
-from labcore.models import GaussianMLPPolicy
-from labcore.precision import bfloat16_units, machine_precision
-from labcore.training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.core.allocator import keep_freed_memory
+from labcore.core.precision import bfloat16_units, machine_precision
+from labcore.learn.pair_training import EpisodeTensors, PairIndex, PreferenceConfig, train_preferences
+from labcore.sim.models import GaussianMLPPolicy
 
 
 def make_data(episodes: int, steps: int, pairs: int, seed: int = 0) -> tuple[EpisodeTensors, PairIndex]:
@@ -117,7 +117,7 @@ def main() -> None:
     print(f"  this CPU {'has' if units else 'has no'} bfloat16 matrix units: the default picks {default} "
           f"({default_s:.1f} s, speed-up {loop / default_s:.1f}x); the faster here was {faster}")
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         write_json_atomic(args.out, {"pairs": len(pairs), "steps": args.steps, "repeats": args.repeats, "times_s": times,
                                      "loop_s": loop, "batched_s": batched, "speedup": loop / batched,

@@ -4,11 +4,11 @@
 
 The study's data cells report, for regret and for return labels, the share of
 random segment pairs whose preferred side also has the better *gap quality*
-(:func:`labcore.segment_data.action_quality`: minus the mean squared distance
+(:func:`labcore.data.segment_data.action_quality`: minus the mean squared distance
 of the executed actions from the expert's). On sweep-into that share is below
 one half for both labels (0.41 and 0.28 on the homogeneous dataset), as if the
 labels preferred the worse actions. This script puts the gap beside a second
-measure, the *expert share* (:func:`labcore.segment_data.expert_share`: the
+measure, the *expert share* (:func:`labcore.data.segment_data.expert_share`: the
 expected share of a segment's steps that the expert component chose, from the
 exact mixture densities), which does not depend on how far a distractor's
 action falls from the expert's at a given phase of the task. For each dataset
@@ -34,8 +34,8 @@ import numpy as np
 def diagnose(folder: Path) -> dict:
     from scipy.stats import spearmanr
 
-    from labcore.policy_label_study import load_prepared
-    from labcore.segment_data import action_quality, expert_share, label_agreement
+    from labcore.data.segment_data import action_quality, expert_share, label_agreement
+    from labcore.studies.policy_label import load_prepared
 
     prep = load_prepared(folder, {})
     gap, share = action_quality(prep.episodes, prep.regret_pool), expert_share(prep.episodes, prep.regret_pool)
@@ -52,8 +52,8 @@ def diagnose(folder: Path) -> dict:
 
 
 def main() -> None:
-    from labcore.policy_label_study import PPL_TASKS
-    from labcore.progress import tqdm
+    from labcore.core.progress import tqdm
+    from labcore.studies.policy_label import PPL_TASKS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sweep", default="runs/sweeps/ppl-study", help="the PPL study's artefact folder")
@@ -63,7 +63,7 @@ def main() -> None:
     root = Path(args.sweep) / args.profile
     results, missing = {}, []
     if args.out and Path(args.out).is_file():
-        from labcore.atomic import read_json_object
+        from labcore.core.atomic import read_json_object
 
         earlier = read_json_object(args.out, "delete it to start afresh")
         if earlier.get("profile") == args.profile:
@@ -85,7 +85,7 @@ def main() -> None:
     if missing:
         print(f"not on this machine (run the study's data cells to make them): {', '.join(missing)}")
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         results = {name: results[name] for name in names if name in results}  # the study's order, whatever order they came in
         write_json_atomic(args.out, {"profile": args.profile, "datasets": results, "missing": missing,

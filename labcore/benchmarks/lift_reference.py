@@ -2,9 +2,9 @@
 
     python -m labcore.benchmarks.lift_reference [--controllers v1 v2] [--demos 200 400] [--out FILE.json]
 
-For each controller of :data:`labcore.policies.LIFT_CONTROLLERS` (``v1``: aim at
+For each controller of :data:`labcore.sim.policies.LIFT_CONTROLLERS` (``v1``: aim at
 the cube's centre, hold still to grasp; ``v2``: aim 1.5 cm below it, keep moving),
-exactly the paper profile's stages 1 and 2 (:mod:`labcore.reproduce`: 400
+exactly the paper profile's stages 1 and 2 (:mod:`labcore.studies.dpo_pipeline`: 400
 demonstrations at noise 0.1 from benchmark seeds 1000 and up, BC for 150 epochs
 with seed 0, log std -2) on the first 200 and on all 400 demonstrations, then
 the evaluation protocol (deterministic actions, 4 x 50 episodes). For each
@@ -29,11 +29,11 @@ def bc_from_controller(variant: str, demo_counts: list[int], workers: int | None
     """One controller: its own evaluation, then BC on the first ``n`` demonstrations for each ``n``; one record."""
     import numpy as np
 
-    from labcore.bc import BCConfig, train_bc
-    from labcore.lift import DPO_SCALES, LIFT_ID
-    from labcore.models import save_policy
-    from labcore.policies import LIFT_CONTROLLERS, LiftScripted
-    from labcore.rollouts import PolicySpec, collection_jobs, evaluate, evaluation_jobs, run_jobs
+    from labcore.learn.bc import BCConfig, train_bc
+    from labcore.sim.models import save_policy
+    from labcore.sim.policies import LIFT_CONTROLLERS, LiftScripted
+    from labcore.sim.rollouts import PolicySpec, collection_jobs, evaluate, evaluation_jobs, run_jobs
+    from labcore.studies.lift import DPO_SCALES, LIFT_ID
 
     scale = DPO_SCALES["paper"]
     ev_kwargs = dict(n_seeds=scale.eval_seeds, n_goals=scale.eval_goals, workers=workers, max_episode_steps=scale.max_episode_steps,
@@ -65,8 +65,8 @@ def bc_from_controller(variant: str, demo_counts: list[int], workers: int | None
 
 
 def main() -> None:
-    from labcore.atomic import write_json_atomic
-    from labcore.lift import DPO_SCALES
+    from labcore.core.atomic import write_json_atomic
+    from labcore.studies.lift import DPO_SCALES
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--controllers", nargs="+", default=["v1", "v2"])

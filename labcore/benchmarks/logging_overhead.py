@@ -5,7 +5,7 @@
 Three versions of the same seeded episode of the noisy scripted expert (noise
 0.1), in one process, interleaved, medians of ``--repeats``:
 
-* plain: :func:`labcore.rollouts.run_episode`, nothing recorded;
+* plain: :func:`labcore.sim.rollouts.run_episode`, nothing recorded;
 * capture: the same with ``MjData.xpos / xquat`` copied after every step
   (:class:`labcore.viz.mujoco_geometry.PoseRecorder`);
 * capture + Rerun: also the static scene (every visual geom, meshes included),
@@ -22,8 +22,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main() -> None:
-    from labcore.atomic import write_json_atomic
-    from labcore.replay import logging_overhead
+    from labcore.core.atomic import write_json_atomic
+    from labcore.sim.replay import logging_overhead
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="metaworld/bin-picking-v3")

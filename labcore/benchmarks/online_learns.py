@@ -7,7 +7,7 @@ Notebook 07's comparison of online PPL with PEBBLE only means something if
 online PPL, on its own, learns at all. This runs the `lab` profile's online run
 of ``--method`` on reach (12,000 environment steps, 500 oracle queries) once per
 training seed, with the profile's configuration changed only by ``--set``
-(``field=value`` of :class:`labcore.online_ppl.OnlinePreferenceConfig`; how a
+(``field=value`` of :class:`labcore.online.contrastive.OnlinePreferenceConfig`; how a
 choice such as the exact KL or a replay window is measured), and reports, per
 seed, the true return of the untrained policy and of the final one on the same
 deterministic evaluation episodes. The claim it checks, printed as ``learns``:
@@ -62,10 +62,10 @@ def verdict(start: list[float], final: list[float]) -> dict:
 
 
 def main() -> None:
-    from labcore.atomic import write_json_atomic
-    from labcore.labels import TEACHERS
-    from labcore.online_ppl import OnlinePreferenceConfig, run_online_preferences
-    from labcore.online_study import ONLINE_SCALES
+    from labcore.core.atomic import write_json_atomic
+    from labcore.data.labels import TEACHERS
+    from labcore.online.contrastive import OnlinePreferenceConfig, run_online_preferences
+    from labcore.studies.equal_feedback import ONLINE_SCALES
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--method", default="ppl", choices=["ppl", "cpl"])

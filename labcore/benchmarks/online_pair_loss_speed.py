@@ -4,8 +4,8 @@
         [--out assets/results/benchmark_online_pair_loss.json]
 
 An online PPL update scores both segments of 64 answered pairs of 50 steps
-(:data:`labcore.online_study.ONLINE_SCALES` ``"paper"``: the exact KL, look-ahead 1) with an actor of 256x256 units
-on reach's observations. :func:`labcore.online_ppl.online_pair_loss` runs the actor once over both sides and takes
+(:data:`labcore.studies.equal_feedback.ONLINE_SCALES` ``"paper"``: the exact KL, look-ahead 1) with an actor of 256x256 units
+on reach's observations. :func:`labcore.online.contrastive.online_pair_loss` runs the actor once over both sides and takes
 the log-densities and the KL from the same ``(mu, std)``. The baseline, :func:`four_pass_loss`, is the loss as it was
 written before: the log-density of each side and the KL of each side, each from its own call of the actor. Both
 are timed on the same minibatches, as full Adam steps (forward, backward, step), side by side in this process, and
@@ -21,9 +21,9 @@ import time
 
 import torch
 
-from labcore.objectives import ppl_pair_loss
-from labcore.online_ppl import OnlinePreferenceConfig, online_kl_steps, online_pair_loss
-from labcore.sac import SquashedGaussianActor
+from labcore.learn.objectives import ppl_pair_loss
+from labcore.online.contrastive import OnlinePreferenceConfig, online_kl_steps, online_pair_loss
+from labcore.online.sac import SquashedGaussianActor
 
 
 def four_pass_loss(actor: SquashedGaussianActor, segments: dict[str, torch.Tensor], config: OnlinePreferenceConfig) -> torch.Tensor:
@@ -68,7 +68,7 @@ def updates_per_second(loss_of, actor: SquashedGaussianActor, batches: list[dict
 
 
 def main(argv=None) -> int:
-    from labcore.online_study import ONLINE_SCALES
+    from labcore.studies.equal_feedback import ONLINE_SCALES
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=1, help="torch threads (a study cell uses one)")
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    from labcore.online import GoalEnvironments
+    from labcore.online.common import GoalEnvironments
 
     config = ONLINE_SCALES["paper"].config_for("ppl", args.task)
     env = GoalEnvironments(args.task, config.max_episode_steps)
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     print(f"one pass / four passes: {ratio:.2f}x ({config.batch_size} pairs of {config.segment} steps, actor {config.hidden}, "
           f"{args.threads} thread(s))")
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         command = (f"python -m labcore.benchmarks.online_pair_loss_speed --threads {args.threads} --updates {args.updates} "
                    f"--task {args.task} --out {args.out}")

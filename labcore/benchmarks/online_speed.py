@@ -19,13 +19,13 @@ import time
 import numpy as np
 import torch
 
-from labcore.atomic import write_json_atomic
-from labcore.labels import Teacher
-from labcore.online import GoalEnvironments
-from labcore.online_study import ONLINE_SCALES
-from labcore.online_ppl import run_online_preferences
-from labcore.pebble import run_pebble
-from labcore.sac import ReplayBuffer, SACAgent
+from labcore.core.atomic import write_json_atomic
+from labcore.data.labels import Teacher
+from labcore.online.common import GoalEnvironments
+from labcore.online.contrastive import run_online_preferences
+from labcore.online.pebble import run_pebble
+from labcore.online.sac import ReplayBuffer, SACAgent
+from labcore.studies.equal_feedback import ONLINE_SCALES
 
 
 def bare_steps_per_second(env_id: str, steps: int, max_episode_steps: int, seed: int = 0) -> float:

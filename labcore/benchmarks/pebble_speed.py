@@ -8,9 +8,9 @@ the rate of SAC's update alone. The baseline here is that update written out in
 plain torch (:func:`bare_sac_updates_per_second`, CleanRL's shape: two critics,
 their targets, a tanh-Gaussian actor, a learned temperature, Adam, minibatches
 drawn from tensors already in memory), at B-Pref's Meta-World sizes
-(:data:`labcore.pebble.BPREF_METAWORLD_SAC`: 3x256 networks, batch 512). It
-shares no code with :mod:`labcore.sac`. Then a short PEBBLE run with
-:data:`labcore.pebble.BPREF_METAWORLD` is timed step by step, and each phase's
+(:data:`labcore.online.pebble.BPREF_METAWORLD_SAC`: 3x256 networks, batch 512). It
+shares no code with :mod:`labcore.online.sac`. Then a short PEBBLE run with
+:data:`labcore.online.pebble.BPREF_METAWORLD` is timed step by step, and each phase's
 rate is printed with its ratio to the baseline (the learned-reward phase, one
 update per step, is almost the whole of a run; the issue's aim is at least 0.5):
 
@@ -110,7 +110,7 @@ def bare_sac_updates_per_second(obs_dim: int, act_dim: int, hidden: tuple[int, .
 
 
 class StepClock:
-    """A progress object for :func:`labcore.pebble.run_pebble` that stamps the time of every step."""
+    """A progress object for :func:`labcore.online.pebble.run_pebble` that stamps the time of every step."""
 
     def __init__(self) -> None:
         self.stamps = [time.perf_counter()]
@@ -128,11 +128,11 @@ def phase_rates(stamps: list[float], seed_steps: int, unsup_steps: int) -> dict[
 
 
 def main(argv=None) -> int:
-    from labcore.atomic import write_json_atomic
-    from labcore.labels import Teacher
-    from labcore.online import GoalEnvironments, evaluate_actor
-    from labcore.pebble import BPREF_METAWORLD, run_pebble
-    from labcore.sac import SACAgent
+    from labcore.core.atomic import write_json_atomic
+    from labcore.data.labels import Teacher
+    from labcore.online.common import GoalEnvironments, evaluate_actor
+    from labcore.online.pebble import BPREF_METAWORLD, run_pebble
+    from labcore.online.sac import SACAgent
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="metaworld/reach-v3")

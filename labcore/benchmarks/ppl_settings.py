@@ -4,7 +4,7 @@
 
 On one dataset of the ``lab`` profile (150 episodes), from the label-free BC start:
 
-1. **diagnostics** of each KL estimator (:data:`labcore.objectives.KL_ESTIMATORS`) at the BC start, over 20 dense
+1. **diagnostics** of each KL estimator (:data:`labcore.learn.objectives.KL_ESTIMATORS`) at the BC start, over 20 dense
    batches: the share of pairs whose loss gradient weight ``|dL/d(S_a - S_b)|`` exceeds 0.99 (the linear part of
    the loss, where a pair never saturates), the cosine between the batch gradients of the exact KL and of the
    offset-only ablation (1 would mean the label never reaches the gradient), and the cosine between the exact KL's
@@ -42,7 +42,7 @@ def _grad(policy, loss) -> torch.Tensor:
 def swapped_labels(data, episodes, phi: str):
     """The same episodes with each one's label replaced by the other behaviour policy's (heterogeneous data): the states
     and actions stay, only the label changes."""
-    from labcore.behaviour_labels import with_labels
+    from labcore.data.behaviour_labels import with_labels
 
     ids = sorted({ep.policy_id for ep in episodes})
     if len(ids) != 2:
@@ -56,8 +56,8 @@ def diagnostics(reference, data, swapped, pool, cfg_of, batches: int = 20, seed:
     """Saturation share per estimator and the two gradient cosines at ``reference`` (see the module docstring)."""
     import copy
 
-    from labcore.segment_data import dense_batch
-    from labcore.segment_training import pair_batch_loss
+    from labcore.data.segment_data import dense_batch
+    from labcore.learn.segment_training import pair_batch_loss
 
     rng = np.random.default_rng([seed, 21])
     policy = copy.deepcopy(reference).train()
@@ -87,11 +87,11 @@ def diagnostics(reference, data, swapped, pool, cfg_of, batches: int = 20, seed:
 
 
 def main(argv=None) -> int:
-    from labcore import policy_label_study as study
-    from labcore.atomic import write_json_atomic
-    from labcore.behaviour_labels import phi_of, with_labels
-    from labcore.segment_training import SegmentTrainingConfig, train_on_segments
-    from labcore.training import EpisodeTensors
+    from labcore.core.atomic import write_json_atomic
+    from labcore.data.behaviour_labels import phi_of, with_labels
+    from labcore.learn.pair_training import EpisodeTensors
+    from labcore.learn.segment_training import SegmentTrainingConfig, train_on_segments
+    from labcore.studies import policy_label as study
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="bin-picking-v3")
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     bc = {s: study.evaluate_policy(references[s], args.task, 50, 1, workers=1, max_episode_steps=scale.max_episode_steps).success_rate
           for s in references}
     sweep = []
-    from labcore.progress import tqdm
+    from labcore.core.progress import tqdm
 
     settings = [(bias, alpha, 1) for bias in BIASES for alpha in ALPHAS] + [(bias, 0.1, h) for bias in BIASES for h in HORIZONS[1:]]
     for bias, alpha, horizon in tqdm(settings, desc="PPL settings"):

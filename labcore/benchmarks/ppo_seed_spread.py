@@ -17,11 +17,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from labcore.models import load_policy
-from labcore.ppo import ppo_finetune
-from labcore.reproduce import (SCALES, collect_demonstrations, evaluate_method, ppo_config, reference_rollouts_and_pairs, rlhf_config,
+from labcore.learn.ppo import ppo_finetune
+from labcore.sim.models import load_policy
+from labcore.studies.dpo_pipeline import (SCALES, collect_demonstrations, evaluate_method, ppo_config, reference_rollouts_and_pairs, rlhf_config,
                                train_reference)
-from labcore.rlhf import train_reward_model
+from labcore.learn.rlhf import train_reward_model
 
 ENV_ID = "metaworld/bin-picking-v3"
 
@@ -73,7 +73,7 @@ def main() -> None:
     print(f"PPO's final success over seeds {args.ppo_seeds}: {result['ppo_success_min']:.0%} to {result['ppo_success_max']:.0%}; "
           f"BC {result['bc']['success_rate']:.0%}")
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         seeds = " ".join(map(str, args.ppo_seeds))
         reuse = f" --reference {args.reference}" if args.reference else ""

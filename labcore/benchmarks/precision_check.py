@@ -3,12 +3,12 @@
     python -m labcore.benchmarks.precision_check --task bin-picking-v3 --sweep runs/sweeps/metaworld-dpo --out FILE.json
 
 On a CPU with bfloat16 matrix units the ``metaworld-dpo`` pipeline trains DPO and both DPOPs in bfloat16
-(``ReproduceScale.precision``, :mod:`labcore.precision`); elsewhere it runs in float32, and a bfloat16 sweep for this
+(``ReproduceScale.precision``, :mod:`labcore.core.precision`); elsewhere it runs in float32, and a bfloat16 sweep for this
 check is made with ``LAB_PRECISION=bfloat16``.
 This retrains each of them in float32 from the *same* BC reference on the *same* pairs (the reference
 cell's artefacts of a finished paper-profile sweep under ``--sweep``), evaluates it on the same 24 x 50
 episodes, and sets it beside the bfloat16 cell's result: the difference of the success rates with
-Newcombe's 95% interval (:func:`labcore.rollouts.difference_interval`). Comparing with a run made
+Newcombe's 95% interval (:func:`labcore.sim.rollouts.difference_interval`). Comparing with a run made
 earlier in float32 would mix in every other difference between the two runs (a different BC
 reference above all); here precision is the only one.
 """
@@ -19,14 +19,14 @@ import argparse
 import time
 from dataclasses import replace
 
-from labcore import dpo_sweep
-from labcore.reproduce import PREFERENCE_METHODS, SCALES, evaluate_method, train_preference_method
-from labcore.rollouts import difference_interval
-from labcore.sweep import Sweep
+from labcore.sim.rollouts import difference_interval
+from labcore.studies import dpo_cells as dpo_sweep
+from labcore.studies.dpo_pipeline import PREFERENCE_METHODS, SCALES, evaluate_method, train_preference_method
+from labcore.sweep.runner import Sweep
 
 
 def compare(task: str, sweep_dir: str, profile: str = "paper", seed: int = 0, progress: bool = True) -> dict:
-    from labcore.sweep import CellContext
+    from labcore.sweep.runner import CellContext
 
     env_id = f"metaworld/{task}"
     cells = dpo_sweep.cells("metaworld-dpo", env_id, profile, seed, precision="bfloat16")  # the sweep it examines
@@ -39,7 +39,7 @@ def compare(task: str, sweep_dir: str, profile: str = "paper", seed: int = 0, pr
     ref_cell = cells[0]
     context = CellContext(artefact_dir=None, inputs={ref_cell.key: records[ref_cell.key]}, input_dirs={ref_cell.key: sweep.artefact_dir(ref_cell)},
                           workers=None, progress=progress)
-    reference, prefs = dpo_sweep._rebuilt({"experiment": "metaworld-dpo", "profile": profile, "seed": seed}, context)
+    reference, prefs = dpo_sweep.rebuilt_reference({"experiment": "metaworld-dpo", "profile": profile, "seed": seed}, context)
     scale = replace(SCALES[profile], precision="float32")
     rows = {}
     for name in PREFERENCE_METHODS:
@@ -68,7 +68,7 @@ def main() -> None:
     args = parser.parse_args()
     result = compare(args.task, args.sweep)
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         write_json_atomic(args.out, dict(result, command=f"python -m labcore.benchmarks.precision_check --task {args.task} --sweep {args.sweep} --out {args.out}"))
 

@@ -1,4 +1,4 @@
-"""What Meta-World's reset costs, simulated and restored from the lab's reset cache (:mod:`labcore.reset_cache`).
+"""What Meta-World's reset costs, simulated and restored from the lab's reset cache (:mod:`labcore.sim.reset_cache`).
 
     python -m labcore.benchmarks.reset_cache_speed [--tasks bin-picking-v3 door-open-v3 ...] [--goals 20] [--out FILE.json]
 
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from labcore.envs import EnvSpec, make_env, set_goal
+from labcore.sim.envs import EnvSpec, make_env, set_goal
 
 
 def measure(task: str, goals: int) -> dict:
@@ -43,7 +43,7 @@ def measure(task: str, goals: int) -> dict:
 
 
 def main() -> None:
-    from labcore.policy_label_study import PPL_TASKS
+    from labcore.studies.policy_label import PPL_TASKS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(PPL_TASKS))
@@ -56,7 +56,7 @@ def main() -> None:
         print(f"{task:>18}: reset simulated {r['simulated_reset_ms']:5.1f} ms ({r['simulated_reset_in_steps']:4.0f} steps of "
               f"{r['step_ms']:.2f} ms), restored {r['restored_reset_ms']:.2f} ms ({r['speedup']:.0f}x)", flush=True)
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         write_json_atomic(args.out, {"goals": args.goals, "tasks": results,
                                      "command": f"python -m labcore.benchmarks.reset_cache_speed --goals {args.goals} --out {args.out}"})

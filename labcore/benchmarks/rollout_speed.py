@@ -17,18 +17,18 @@ makes the simulator work as it does in the lab's studies):
    process, one ``MT1`` benchmark and one environment per benchmark seed
    reused for its 50 goals, the observation normalised and the policy called
    once per step (``torch.FloatTensor(...).unsqueeze(0)``, ``get_action``);
-3. **labcore evaluation** (:func:`labcore.rollouts.evaluate`): 1 worker, then
+3. **labcore evaluation** (:func:`labcore.sim.rollouts.evaluate`): 1 worker, then
    ``workers`` workers; deterministic episodes stepped side by side
-   (:data:`labcore.rollouts.LOCKSTEP_ENVS` per worker) with one batched policy call per step,
-   each goal's reset restored from the lab's reset cache (:mod:`labcore.reset_cache`) instead of
+   (:data:`labcore.sim.rollouts.LOCKSTEP_ENVS` per worker) with one batched policy call per step,
+   each goal's reset restored from the lab's reset cache (:mod:`labcore.sim.reset_cache`) instead of
    simulated; once more with the cache switched off (``LAB_RESET_CACHE=0``), every reset simulated;
-4. **labcore collection** (:func:`labcore.rollouts.run_jobs`): the scripted
+4. **labcore collection** (:func:`labcore.sim.rollouts.run_jobs`): the scripted
    expert with Gaussian noise, and the BC policy sampling its Gaussian (the
    rollouts preference pairs are made of), 1 worker and ``workers`` workers.
 
 Every variant starts with no environment and no policy built, so each pays
 for building what it uses. Goal sets are the exception: the lab keeps each
-``MT1`` goal set on disk once drawn (:func:`labcore.envs._metaworld_benchmark`;
+``MT1`` goal set on disk once drawn (:func:`labcore.sim.envs.metaworld_goals`;
 drawing one costs about 0.65 s), and so are the reset states (simulated once per goal, on the
 first run on a machine); the benchmark draws both before the clocks start, while the course
 report's loop draws its goals as its code does. The ratios the lab aims at: one labcore worker at
@@ -50,11 +50,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from labcore import rollouts
-from labcore.envs import _metaworld_benchmark, make_env_from_spec, set_goal
-from labcore.reset_cache import MetaWorldResetCache
 from labcore.benchmarks.course_report_code import CourseReportPolicy, course_report_evaluation
-from labcore.rollouts import PolicySpec, collection_jobs, default_workers, evaluation_jobs, run_jobs
+from labcore.sim import rollouts
+from labcore.sim.envs import metaworld_goals, make_env_from_spec, set_goal
+from labcore.sim.reset_cache import MetaWorldResetCache
+from labcore.sim.rollouts import PolicySpec, collection_jobs, default_workers, evaluation_jobs, run_jobs
 
 
 def bare_env_step(task: str, episodes: list) -> tuple[float, float]:
@@ -87,9 +87,8 @@ def bare_env_step(task: str, episodes: list) -> tuple[float, float]:
 
 
 def _fresh_caches() -> None:
-    rollouts._ENVS.clear()
-    rollouts._POLICIES.clear()
-    _metaworld_benchmark.cache_clear()
+    rollouts.clear_process_caches()
+    metaworld_goals.cache_clear()
     MetaWorldResetCache.forget()  # the files stay, as after any earlier run on this machine
 
 
@@ -107,7 +106,7 @@ def warm_reset_cache(jobs) -> None:
 
 @contextlib.contextmanager
 def reset_cache_off():
-    """Every Meta-World reset simulated, as without :mod:`labcore.reset_cache` (forked workers inherit the switch)."""
+    """Every Meta-World reset simulated, as without :mod:`labcore.sim.reset_cache` (forked workers inherit the switch)."""
     before = os.environ.get("LAB_RESET_CACHE")
     os.environ["LAB_RESET_CACHE"] = "0"
     try:
@@ -128,7 +127,7 @@ def _timed(fn) -> tuple[float, object]:
 
 def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
     """One instrumented worker: shares of the wall time in ``env.step``, in ``env.reset``, in the policy, and elsewhere."""
-    from labcore.envs import make_env_from_spec
+    from labcore.sim.envs import make_env_from_spec
 
     totals = {"simulator": 0.0, "resets": 0.0, "policy": 0.0}
     original_make, original_build = rollouts.make_env_from_spec, PolicySpec.build
@@ -168,8 +167,8 @@ def where_the_time_goes(jobs, spec: PolicySpec) -> dict[str, float]:
 
 
 def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 0, repeats: int = 3) -> dict:
-    from labcore.bc import BCConfig, train_bc
-    from labcore.models import save_policy
+    from labcore.learn.bc import BCConfig, train_bc
+    from labcore.sim.models import save_policy
 
     task = env_id.split("/", 1)[1]
     torch.set_num_threads(1)  # every variant is one process per core
@@ -180,7 +179,7 @@ def measure(env_id: str, episodes: int, workers: int, noise: float, seed: int = 
     spec = PolicySpec("checkpoint", None, str(save_policy(policy, folder / "bc.pt")))
     eval_jobs = evaluation_jobs(env_id, n_seeds=-(-episodes // 50), n_goals=min(50, episodes))[:episodes]
     for bench in {j.env.benchmark_seed for j in eval_jobs + collection_jobs(env_id, episodes, seed + 1)}:
-        _metaworld_benchmark(task, bench)  # the lab's goal-set cache, warm as after any earlier run on this machine
+        metaworld_goals(task, bench)  # the lab's goal-set cache, warm as after any earlier run on this machine
     warm_reset_cache(eval_jobs + collection_jobs(env_id, episodes, seed + 1))  # and its reset cache, the same
     steps = episodes * eval_jobs[0].env.max_episode_steps
     samples: dict[str, list[float]] = {}
@@ -261,7 +260,7 @@ def main() -> None:
         parser.error("this benchmark compares against Meta-World code; for robosuite/Lift use labcore.benchmarks.rollout_throughput.")
     results = measure(args.env, args.episodes, args.workers, args.noise, repeats=args.repeats)
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         command = (f"python -m labcore.benchmarks.rollout_speed --env {args.env} --episodes {args.episodes} --workers {args.workers} "
                    f"--noise {args.noise} --repeats {args.repeats}")

@@ -13,7 +13,7 @@ Three measurements over the same episodes (same goals, same seeds, same policy):
    environment built with robosuite's defaults, so a hard reset per episode);
 2. **labcore, 1 worker**: the same code path as 3 in one process (environments
    reused across goals), which separates the gain of reuse from that of parallelism;
-3. **labcore**: :func:`labcore.rollouts.run_jobs` with one worker per core and
+3. **labcore**: :func:`labcore.sim.rollouts.run_jobs` with one worker per core and
    environments reused across goals (collection: noisy scripted expert;
    evaluation: deterministic);
 3. **ceiling**: ``mujoco.mj_step`` on the same model in a bare loop, converted
@@ -30,16 +30,16 @@ import time
 
 import numpy as np
 
-from labcore.envs import make_env_from_spec, mujoco_handles
-from labcore.policies import sample_action, scripted_policy
-from labcore.rollouts import PolicySpec, collection_jobs, default_workers, run_jobs
+from labcore.sim.envs import make_env_from_spec, mujoco_handles
+from labcore.sim.policies import sample_action, scripted_policy
+from labcore.sim.rollouts import PolicySpec, collection_jobs, default_workers, run_jobs
 
 
 def plain_robosuite_loop(jobs, noise_std: float) -> int:
     """Robosuite as its README would have it: one environment with the default hard reset, stepped in a loop."""
     import robosuite
 
-    from labcore.envs import ROBOSUITE_CONTROL_FREQ, RobosuiteEnv
+    from labcore.sim.envs import ROBOSUITE_CONTROL_FREQ, RobosuiteEnv
 
     task = jobs[0].env.env_id.split("/", 1)[1]
     env = robosuite.make(task, robots="Panda", has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
@@ -49,10 +49,10 @@ def plain_robosuite_loop(jobs, noise_std: float) -> int:
     for job in jobs:
         policy = scripted_policy(job.env.env_id, noise_std)
         rng = np.random.default_rng(job.seed)
-        obs = RobosuiteEnv._flat(env.reset())
+        obs = RobosuiteEnv.flat_observation(env.reset())
         for _ in range(job.env.max_episode_steps):
             action = sample_action(policy, obs, rng, low, high, deterministic=job.deterministic).executed
-            obs = RobosuiteEnv._flat(env.step(action)[0])
+            obs = RobosuiteEnv.flat_observation(env.step(action)[0])
             steps += 1
     return steps
 
@@ -80,7 +80,7 @@ def plain_loop(jobs, noise_std: float) -> int:
 def mj_step_ceiling(env_id: str, seconds: float = 2.0) -> tuple[float, int]:
     import mujoco
 
-    from labcore.envs import EnvSpec
+    from labcore.sim.envs import EnvSpec
 
     env = make_env_from_spec(EnvSpec(env_id))
     env.reset(seed=0)
@@ -104,13 +104,13 @@ def measure(env_id: str, episodes: int, noise_std: float, workers: int, max_epis
         start = time.perf_counter()
         steps = plain_loop(jobs, noise_std)
         plain = steps / (time.perf_counter() - start)
-        from labcore import rollouts
+        from labcore.sim import rollouts
 
-        rollouts._ENVS.clear()  # every variant builds its environments afresh
+        rollouts.clear_process_caches(policies=False)  # every variant builds its environments afresh
         start = time.perf_counter()
         eps = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=1, desc=mode, progress=False)
         single = sum(len(e) for e in eps) / (time.perf_counter() - start)
-        rollouts._ENVS.clear()
+        rollouts.clear_process_caches(policies=False)
         start = time.perf_counter()
         eps = run_jobs(jobs, [PolicySpec("scripted", noise_std)], workers=workers, desc=mode, progress=False)
         ours = sum(len(e) for e in eps) / (time.perf_counter() - start)
@@ -139,7 +139,7 @@ def main() -> None:
     args = parser.parse_args()
     results = measure(args.env, args.episodes, args.noise, args.workers, args.max_steps)
     if args.out:
-        from labcore.atomic import write_json_atomic
+        from labcore.core.atomic import write_json_atomic
 
         write_json_atomic(args.out, dict(results, command=f"python -m labcore.benchmarks.rollout_throughput --env {args.env} --episodes {args.episodes} --noise {args.noise} --workers {args.workers} --max-steps {args.max_steps}"))
 

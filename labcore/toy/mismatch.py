@@ -336,7 +336,7 @@ def sampled_accuracy(
     (generators spawned from ``seed``) and fits each score; returns
     ``{score: [len(n_pairs)]}``.
     """
-    from labcore.progress import tqdm
+    from labcore.core.progress import tqdm
 
     truth = np.sign(optimal_margin(cfg))
     children = np.random.SeedSequence(seed).spawn(len(n_pairs) * n_datasets)
@@ -384,7 +384,7 @@ def phase_diagram(
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
     """Margins of each method on a grid, ``{method: [len(slips), len(expert_weights)]}``."""
-    from labcore.progress import tqdm
+    from labcore.core.progress import tqdm
 
     out = {m: np.zeros((len(slips), len(expert_weights))) for m in methods}
     cells = [(i, j) for i in range(len(slips)) for j in range(len(expert_weights))]

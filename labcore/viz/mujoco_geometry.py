@@ -178,7 +178,7 @@ def visual_geoms(model, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[Visual
 
     The default groups are those of MuJoCo's default ``mjvOption``; a simulator
     whose own viewer hides some (Robosuite hides its collision geoms, group 0)
-    passes its own (``labcore.envs.visual_geom_groups``).
+    passes its own (``labcore.sim.envs.visual_geom_groups``).
     """
     import mujoco
 

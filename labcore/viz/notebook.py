@@ -51,7 +51,7 @@ os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")
 
 def _shown(path: Path) -> str:
     """``path`` relative to the checkout when it lies inside it (what a student would type)."""
-    from labcore.paths import REPO_ROOT
+    from labcore.core.paths import REPO_ROOT
 
     try:
         return str(path.resolve().relative_to(REPO_ROOT.resolve()))

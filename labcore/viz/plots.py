@@ -65,7 +65,7 @@ def learning_curves(axes, methods: Mapping[str, Mapping], names: Mapping[str, st
     return against environment steps; for each method the mean over seeds with the range (min to max) shaded.
 
     ``methods[key]["curves"]``: one dict per seed with ``env_steps``, ``queries``, ``success``, ``mean_return`` (the
-    study summaries of :func:`labcore.online_study.summarise`); the seeds of a method share their evaluation steps.
+    study summaries of :func:`labcore.studies.equal_feedback.summarise`); the seeds of a method share their evaluation steps.
     """
     if len(axes) != 3:
         raise ValueError(f"learning_curves draws on 3 axes; got {len(axes)}.")
@@ -116,7 +116,7 @@ def still_frame_grid(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[i
     plt.close(fig)
     data = buffer.getvalue()
     if save_as is not None:
-        from labcore.atomic import atomic_path
+        from labcore.core.atomic import atomic_path
 
         with atomic_path(save_as) as tmp:
             tmp.write_bytes(data)
@@ -133,8 +133,8 @@ def show_still_frames(rows: Mapping[str, Sequence[np.ndarray]], steps: Sequence[
     The stills committed under ``assets/figures/`` come from the lab run (the README shows them), so a smoke or
     paper run never overwrites them. Returns nothing, so that a cell ending in it shows the picture and no bytes.
     """
-    from labcore.paths import ASSETS_DIR
-    from labcore.profiles import current_profile
+    from labcore.core.paths import ASSETS_DIR
+    from labcore.core.profiles import current_profile
 
     save_as = ASSETS_DIR / "figures" / figure_name if figure_name is not None and current_profile() == "lab" else None
     still_frame_grid(rows, steps, title, save_as)

@@ -67,11 +67,11 @@ class RerunMetricsLogger:
         streaming into one recording): the plots are laid out for all of them from the start.
 
         A viewer keeps one blueprint per application id: training curves and robot scenes have their own
-        (``labcore-training`` here, ``labcore-rollouts`` for :func:`labcore.replay.record_rollouts`), so streaming both
+        (``labcore-training`` here, ``labcore-rollouts`` for :func:`labcore.sim.replay.record_rollouts`), so streaming both
         into one viewer lays each out its own way."""
         from labcore.viz import rerun_scene as rs
 
-        self._rr = rs._rr()
+        self._rr = rs.rerun_module()
         self._rs = rs
         self.path = Path(path)
         self.prefix = prefix

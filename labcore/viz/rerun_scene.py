@@ -36,7 +36,8 @@ GEOMETRY_COMPONENTS = ("Boxes3D:half_sizes", "Ellipsoids3D:half_sizes", "Capsule
 """Columns that mark an entity as a geom's shape (used when reading a recording back)."""
 
 
-def _rr():
+def rerun_module():
+    """The ``rerun`` module, imported when first needed (a clear error if rerun-sdk is missing)."""
     try:
         import rerun as rr
     except ImportError as err:  # pragma: no cover - rerun-sdk is pinned in environment.txt
@@ -60,7 +61,7 @@ def new_recording(path: str | os.PathLike | None, recording_name: str, applicati
     through the widget's channel), the same recording has that second sink. One recording, two sinks: what the
     viewer shows is what the file holds.
     """
-    rr = _rr()
+    rr = rerun_module()
     recording = rr.RecordingStream(application_id, recording_id=recording_name)
     sinks = []
     if path is not None:
@@ -118,7 +119,7 @@ def recording_file(path: str | os.PathLike, recording_name: str, blueprint=None,
 
 
 def _shape(geom: VisualGeom):
-    rr = _rr()
+    rr = rerun_module()
     colour = np.round(np.clip(geom.rgba, 0, 1) * 255).astype(np.uint8)
     size = geom.size
     if geom.kind == "box":
@@ -143,7 +144,7 @@ def _shape(geom: VisualGeom):
 def log_model(recording, model, prefix: str, groups: tuple[int, ...] = VISIBLE_GROUPS) -> list[str]:
     """Log every visual geom and site of ``model`` (``groups`` shown) under ``prefix/bodies`` (static); returns the body names
     used. Log it after the episode's reset: sites such as Meta-World's goal move there."""
-    rr = _rr()
+    rr = rerun_module()
     names = body_names(model)
     for geom in scene_parts(model, groups):
         path = f"{prefix}/bodies/{names[geom.body_id]}/{geom.name}"
@@ -153,7 +154,7 @@ def log_model(recording, model, prefix: str, groups: tuple[int, ...] = VISIBLE_G
 
 
 def _indexes(steps: np.ndarray, times: np.ndarray | None):
-    rr = _rr()
+    rr = rerun_module()
     indexes = [rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64))]
     if times is not None:
         indexes.append(rr.TimeColumn("sim_time", duration=np.asarray(times, dtype=np.float64)))
@@ -162,7 +163,7 @@ def _indexes(steps: np.ndarray, times: np.ndarray | None):
 
 def log_trajectory(recording, model, prefix: str, trajectory: BodyTrajectory, trace_end_effector: bool = True) -> None:
     """Body world poses at every captured step, and the end-effector's path."""
-    rr = _rr()
+    rr = rerun_module()
     if trajectory.xpos.shape[1] != model.nbody:
         raise ValueError(f"the trajectory has {trajectory.xpos.shape[1]} bodies, the model {model.nbody}: was it recorded on another model?")
     names = body_names(model)
@@ -181,7 +182,7 @@ def log_trajectory(recording, model, prefix: str, trajectory: BodyTrajectory, tr
 def log_pose(recording, model, prefix: str, step: int, time: float, xpos: np.ndarray, xquat: np.ndarray) -> None:
     """Body world poses of one captured state (``xpos: [nbody, 3]``, ``xquat: [nbody, 4]`` as MuJoCo's ``w, x, y, z``) and
     the end-effector's point, at ``step`` / ``time``: the scene of :func:`log_trajectory`, one step at a time, for streaming."""
-    rr = _rr()
+    rr = rerun_module()
     if xpos.shape[0] != model.nbody:
         raise ValueError(f"the state has {xpos.shape[0]} bodies, the model {model.nbody}: was it captured on another model?")
     recording.set_time("step", sequence=int(step))
@@ -194,14 +195,14 @@ def log_pose(recording, model, prefix: str, step: int, time: float, xpos: np.nda
 
 def log_end_effector_path(recording, model, prefix: str, trajectory: BodyTrajectory) -> None:
     """The end-effector's whole path as one static line."""
-    rr = _rr()
+    rr = rerun_module()
     path = trajectory.xpos[:, end_effector_body(model)]
     recording.log(f"{prefix}/ee_path", rr.LineStrips3D([path], colors=[[255, 200, 0]], radii=[0.003]), static=True)
 
 
 def log_series(recording, path: str, steps: Sequence[int], values: Sequence[float], times: Sequence[float] | None = None) -> None:
     """One scalar per step on the ``step`` (and ``sim_time``) timeline. Non-finite values (a Dirac's +inf) are left out."""
-    rr = _rr()
+    rr = rerun_module()
     values = np.asarray(values, dtype=np.float64)
     steps = np.asarray(steps)
     if values.shape != steps.shape:
@@ -225,7 +226,7 @@ def log_step_series(recording, prefix: str, steps: Sequence[int], series: Mappin
 def log_clock(recording, path: str, steps: Sequence[int], times: Sequence[float], total: int) -> None:
     """A text at ``path`` that reads "step t of ``total``, s seconds" at every step: what a person judging a segment can
     see of time without any plot (the teacher panel shows no reward)."""
-    rr = _rr()
+    rr = rerun_module()
     steps, times = np.asarray(steps, dtype=np.int64), np.asarray(times, dtype=np.float64)
     start = times[0] if len(times) else 0.0
     text = [f"step {int(t)} of {total}, {s - start:.2f} s" for t, s in zip(steps, times)]
@@ -237,7 +238,7 @@ SERIES_PLOTS = {
     "reward and success": ["$origin/reward", "$origin/success"],
     "log-probabilities": ["$origin/log_prob/**", "$origin/log_prob_behaviour"],
 }
-"""One plot per kind of series (:func:`labcore.replay.episode_series` names them): actions in [-1, 1] never share an
+"""One plot per kind of series (:func:`labcore.sim.replay.episode_series` names them): actions in [-1, 1] never share an
 axis with rewards of 10 or log-probabilities of -50."""
 
 
