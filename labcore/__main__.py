@@ -136,82 +136,35 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    """Look the study up (:mod:`labcore.studies.registry`), run its missing cells of the selection, merge, write."""
     from labcore.core.paths import display_path
+    from labcore.studies.registry import Incomplete, Selection, study
+    from labcore.sweep.runner import Sweep, run_sweep, with_inputs
 
-    profile, retries = args.profile, args.retries  # main() has set the profile from $LAB_PROFILE when not given
-    if args.study == "check":
-        from labcore.sweep import check as sweep_check
-        from labcore.sweep.runner import Sweep, run_sweep
-
-        cells = sweep_check.cells(draws=args.draws)
-        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers)
-        records = Sweep(cells, args.out, args.storage).records()
-        if not report.complete or "total" not in records:
-            return 1
-        result = sweep_check.merge(records)
-        print(f"check study: total {result['total']:.6f} over {len(result['draws'])} draws")
-    elif args.study in ("ppl-study", "ppl-lift"):
-        from labcore.studies.policy_label import run_study
-
-        scale = None
-        if args.study == "ppl-lift":
-            from labcore.studies.lift import LABEL_STUDY_SCALES
-
-            scale = LABEL_STUDY_SCALES[profile]
-        result = run_study(profile, tasks=tuple(args.task) if args.task else None, workers=args.workers, cell_dir=Path(args.out),
-                           max_cells=args.max_cells, methods=args.methods, training_seeds=args.training_seeds, datasets=args.datasets,
-                           storage=args.storage, ray_address=args.ray, retries=retries, scale=scale, experiment=args.study)
-        print(f"{result['cells_done']} of {result['cells_planned']} cells done"
-              + (f"; missing {len(result['missing_cells'])}: {', '.join(result['missing_cells'][:5])}"
-                 + (" ..." if len(result["missing_cells"]) > 5 else "") if result["missing_cells"] else ""))
-    elif args.study == "online":
-        from labcore.studies import equal_feedback as online_study
-        from labcore.sweep.runner import Sweep, run_sweep
-
-        cells = online_study.cells(profile)
-        selected = online_study.select_cells(cells, args.task, args.methods, args.training_seeds)
-        if args.partial and not (args.task or args.methods or args.training_seeds):
-            selected = []  # --partial alone merges what is done and starts nothing (the rest can take hours)
-        report = run_sweep(selected, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc="online",
-                           cell_progress=args.ray is None)  # a bar over each run's steps here; on Ray, the cell bar only
-        records = Sweep(cells, args.out, args.storage).records()
-        if not report.complete:
-            return 1
-        missing = [c.key for c in cells if c.key not in records]
-        if missing and not args.partial:
-            print(f"online: {len(records)} of {len(cells)} cells done; {len(missing)} still to run (the same command without "
-                  "--task / --methods / --training-seeds runs them; --partial merges what is done)")
-            return 0 if not args.merged else 1
-        result = online_study.merge(profile, records, partial=args.partial)
-        if not result["complete"]:
-            result["continue_with"] = (f"python -m labcore sweep online --profile {profile} --out {display_path(args.out)}"
-                                       + (f" --merged {display_path(args.merged)}" if args.merged else ""))
-            print(f"online: merged {result['cells_done']} of {result['cells_planned']} cells; to go on: {result['continue_with']}")
-        for task, entry in result["tasks"].items():
-            print(f"{task}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in entry["methods"].items()))
-    elif args.study in ("metaworld-dpo", "robosuite-dpo"):
-        from labcore.studies import dpo_cells as dpo_sweep
-        from labcore.sweep.runner import Sweep, run_sweep
-
-        if args.study == "robosuite-dpo":
-            if args.task and args.task != ["Lift"]:
-                raise ValueError("robosuite-dpo runs on Lift only; leave out --task.")
-            env_ids = ["robosuite/Lift"]
-        else:
-            if not args.task:
-                raise ValueError("metaworld-dpo needs --task, e.g. --task bin-picking-v3 (several tasks make one grid).")
-            env_ids = [t if t.startswith("metaworld/") else f"metaworld/{t}" for t in args.task]
-        cells = [c for env_id in env_ids for c in dpo_sweep.cells(args.study, env_id, profile, args.seed)]
-        report = run_sweep(cells, args.out, args.storage, ray_address=args.ray, retries=retries, workers=args.workers, desc=args.study)
-        records = Sweep(cells, args.out, args.storage).records()
-        if not report.complete:
-            return 1
-        merged = {env_id: dpo_sweep.merge(args.study, env_id, profile, args.seed, records) for env_id in env_ids}
-        for env_id, record in merged.items():
-            print(f"{env_id}: " + ", ".join(f"{name} {m['success_rate']:.1%}" for name, m in record["methods"].items()))
-        result = merged[env_ids[0]] if len(env_ids) == 1 else {"experiment": args.study, "tasks": merged}
-    else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown study {args.study!r}; available: check, ppl-study, ppl-lift, metaworld-dpo, robosuite-dpo, online.")
+    profile = args.profile  # main() has set it from $LAB_PROFILE when not given
+    s = study(args.study)
+    selection = Selection(tasks=tuple(args.task) if args.task else None, methods=tuple(args.methods) if args.methods else None,
+                          training_seeds=tuple(args.training_seeds) if args.training_seeds else None,
+                          datasets=tuple(args.datasets) if args.datasets else None, max_cells=args.max_cells, seed=args.seed,
+                          draws=args.draws, partial=args.partial)
+    cells = s.cells(profile, selection)
+    out = s.folder(Path(args.out), profile)
+    storage = Path(args.storage) if args.storage else s.storage(profile)
+    chosen = s.to_run(Sweep(cells, out, storage), selection)
+    report = run_sweep(with_inputs(cells, chosen), out, storage, ray_address=args.ray, retries=args.retries, workers=args.workers,
+                       desc=f"{args.study} {profile}", cell_progress=args.ray is None)  # says what it skipped and ran
+    if not report.complete:
+        return 1
+    try:
+        result = s.merge(profile, selection, Sweep(cells, out, storage))
+    except Incomplete as err:
+        print(err)
+        return 1 if args.merged else 0
+    if result.get("complete") is False:
+        result["continue_with"] = (f"python -m labcore sweep {args.study} --profile {profile} --out {display_path(args.out)}"
+                                   + (f" --merged {display_path(args.merged)}" if args.merged else ""))
+        print(f"{args.study}: to go on: {result['continue_with']}")
+    print(s.summary(result))
     if args.merged:
         result["command"] = recorded_command()
         write_json_atomic(args.merged, result)
@@ -322,12 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--training-seeds", type=int, nargs="+", default=None, help="ppl-study: run only these training seeds' cells now")
     p.set_defaults(func=cmd_reproduce)
 
+    from labcore.studies.registry import STUDIES
+
     p = sub.add_parser("sweep", help="run a study's grid of cells here or on a Ray cluster, skipping the cells already done")
-    p.add_argument("study", choices=["ppl-study", "ppl-lift", "metaworld-dpo", "robosuite-dpo", "online", "check"],
-                   help="ppl-study: PPL vs CPL (notebook 04; cells under OUT/<profile>/); ppl-lift: the same study on Robosuite Lift "
-                        "(notebook 05; assets/results/ppl_lift is the committed folder); metaworld-dpo / robosuite-dpo: the DPO "
-                        "pipeline of notebooks 03 / 05 (a reference cell, then one cell per method); online: PEBBLE vs online PPL / CPL "
-                        "(notebook 07; one cell per task, method and seed); check: a seconds-long study to try a cluster")
+    p.add_argument("study", choices=list(STUDIES), help="; ".join(f"{name}: {st.help}" for name, st in STUDIES.items()))
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
     p.add_argument("--out", required=True, help="run folder for the cell files (ppl-study: assets/results/ppl_study is the committed one, ppl-lift: assets/results/ppl_lift)")
     p.add_argument("--storage", default=None,

@@ -34,6 +34,13 @@ def test_the_lift_study_runs_through_the_sweep_runner_with_its_labels_estimator_
     capsys.readouterr()
     again = study.run_study("smoke", **kwargs)
     assert "0 to run now" in capsys.readouterr().out and again["tasks"] == merged["tasks"]
+    # the command line reaches the same grid, folder and merge through the study registry: nothing to run, same record
+    from labcore.__main__ import main
+
+    assert main(["sweep", "ppl-lift", "--profile", "smoke", "--out", str(tmp_path / "cells"), "--storage", str(tmp_path / "store"),
+                 "--workers", "1", "--datasets", "heterogeneous", "--merged", str(tmp_path / "lift.json")]) == 0
+    assert "0 to run now" in capsys.readouterr().out
+    assert json.loads((tmp_path / "lift.json").read_text())["tasks"] == json.loads(json.dumps(merged["tasks"]))
 
 
 def test_every_committed_lift_cell_is_current_and_names_its_estimator_and_family():

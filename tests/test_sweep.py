@@ -483,3 +483,23 @@ def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
         assert row["difference_ci95"][0] <= row["difference"] <= row["difference_ci95"][1]
         assert row["float32"]["episodes"] == row["bfloat16"]["episodes"] == 5
     assert (tmp_path / "run" / "artefacts").is_dir() and len(list((tmp_path / "run" / "artefacts").glob("*/dpo.pt"))) == 1
+
+
+def test_the_sweep_command_looks_every_study_up_in_one_registry(tmp_path):
+    """One interface: each study plans its grid, picks what runs and merges through the same three functions; the
+    command line's choices are the registry's names, and an unknown name is refused with the list."""
+    from labcore.__main__ import build_parser
+    from labcore.studies.registry import STUDIES, Selection, study
+
+    for name in STUDIES:
+        args = build_parser().parse_args(["sweep", name, "--out", str(tmp_path)])
+        assert args.study == name
+        selection = Selection(tasks=("bin-picking-v3",) if name == "metaworld-dpo" else None)
+        cells = study(name).cells("smoke", selection)
+        sweep = Sweep(cells, study(name).folder(tmp_path, "smoke"))  # keys unique, inputs first
+        chosen = study(name).to_run(sweep, selection)
+        assert cells and chosen and {c.key for c in chosen} <= set(sweep.by_key), name
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["sweep", "no-such-study", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="available: ppl-study, ppl-lift"):
+        study("no-such-study")

@@ -393,51 +393,50 @@ def run_study(profile: str, tasks=None, workers: int | None = None, progress: bo
     cells were trained from (other code, another CPU) makes those of them in the selection run again (the others
     count as missing until a run selects them).
     """
-    from labcore.sweep.runner import Sweep, run_sweep
+    from labcore.sweep.runner import Sweep, run_sweep, with_inputs
 
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     scale = scale or SCALES[profile]
-    if methods is not None:
-        unknown = set(methods) - set(METHODS) - set(RETURN_CONTRASTS)
-        if unknown:
-            raise ValueError(f"unknown method(s) {sorted(unknown)}; the study has {METHODS + RETURN_CONTRASTS}.")
     cells = sweep_cells(profile, scale, tasks)
     out = Path(cell_dir) / profile
     storage = Path(storage) if storage is not None else runs_dir("sweeps", experiment, profile)
-    if datasets is not None and set(datasets) - set(DATASETS):
-        raise ValueError(f"unknown dataset(s) {sorted(set(datasets) - set(DATASETS))}; the study has {DATASETS}.")
-    todo_keys = {c.key for c in Sweep(cells, out, storage).to_run()[0]}
-    selected = [c for c in cells if c.config.get("method") is not None
-                and (methods is None or c.config["method"] in methods) and (training_seeds is None or c.config["seed"] in training_seeds)
-                and (datasets is None or c.config["dataset"] in datasets)]
-    missing = [c for c in selected if c.key in todo_keys]
-    if max_cells is not None:
-        # a bounded run takes only missing cells: finished ones made stale by a remade BC checkpoint wait for a later run
-        missing = missing[:max_cells]
-        chosen = missing
-    else:
-        # the finished cells of the selection go along: skipped, unless their BC checkpoint comes out different when remade
-        chosen = [c for c in selected if c.key not in todo_keys or c in missing] if missing else []
-    planned = sum(1 for c in cells if c.config.get("method") is not None)
-    print(f"{experiment} ({profile}): {planned} cells, {planned - sum(1 for c in cells if c.key in todo_keys and c.config.get('method'))} "
-          f"already done, {len(missing)} to run now", flush=True)
+    chosen = cells_to_run(Sweep(cells, out, storage), methods, training_seeds, datasets, max_cells, f"{experiment} ({profile})")
     if chosen:
         run_sweep(with_inputs(cells, chosen), out, storage, ray_address=ray_address, retries=retries, workers=workers, progress=progress,
                   desc=f"{experiment} {profile}", cell_progress=progress)
     return merge_cells(profile, scale, tasks, cell_dir, experiment)
 
 
-def with_inputs(cells: list, chosen: list) -> list:
-    """``chosen`` and every cell they read, directly or not, in the study's order."""
-    by_key = {c.key: c for c in cells}
-    keep, stack = set(), [c.key for c in chosen]
-    while stack:
-        key = stack.pop()
-        if key not in keep:
-            keep.add(key)
-            stack.extend(by_key[key].inputs)
-    return [c for c in cells if c.key in keep]
+def cells_to_run(sweep, methods=None, training_seeds=None, datasets=None, max_cells: int | None = None, name: str = "ppl-study") -> list:
+    """The method cells of ``sweep``'s grid to run now (the runner adds the data and BC cells they read).
+
+    ``methods`` / ``training_seeds`` / ``datasets`` (``None``: all) pick the cells; of those, the missing ones run, and
+    the finished ones go along to be skipped, unless the BC checkpoint they read comes out different when remade
+    (then they run again). ``max_cells`` takes only missing cells, at most that many: finished ones made stale by a
+    remade checkpoint wait for a later run. Prints how many cells the study has, are done and run now.
+    """
+    if methods is not None:
+        unknown = set(methods) - set(METHODS) - set(RETURN_CONTRASTS)
+        if unknown:
+            raise ValueError(f"unknown method(s) {sorted(unknown)}; the study has {METHODS + RETURN_CONTRASTS}.")
+    if datasets is not None and set(datasets) - set(DATASETS):
+        raise ValueError(f"unknown dataset(s) {sorted(set(datasets) - set(DATASETS))}; the study has {DATASETS}.")
+    cells = sweep.cells
+    todo_keys = {c.key for c in sweep.to_run()[0]}
+    selected = [c for c in cells if c.config.get("method") is not None
+                and (methods is None or c.config["method"] in methods) and (training_seeds is None or c.config["seed"] in training_seeds)
+                and (datasets is None or c.config["dataset"] in datasets)]
+    missing = [c for c in selected if c.key in todo_keys]
+    if max_cells is not None:
+        missing = missing[:max_cells]
+        chosen = missing
+    else:
+        chosen = [c for c in selected if c.key not in todo_keys or c in missing] if missing else []
+    planned = sum(1 for c in cells if c.config.get("method") is not None)
+    print(f"{name}: {planned} cells, {planned - sum(1 for c in cells if c.key in todo_keys and c.config.get('method'))} "
+          f"already done, {len(missing)} to run now", flush=True)
+    return chosen
 
 
 def sweep_cells(profile: str, scale: StudyScale | None = None, tasks=None) -> list:

@@ -501,6 +501,18 @@ class Sweep:
         return cell.function, cell.config, inputs, dirs, None if artefacts is None else str(artefacts), workers, progress
 
 
+def with_inputs(cells: list, chosen: list) -> list:
+    """``chosen`` and every cell they read, directly or not, in the study's order."""
+    by_key = {c.key: c for c in cells}
+    keep, stack = set(), [c.key for c in chosen]
+    while stack:
+        key = stack.pop()
+        if key not in keep:
+            keep.add(key)
+            stack.extend(by_key[key].inputs)
+    return [c for c in cells if c.key in keep]
+
+
 def _bar(total: int, desc: str, progress: bool):
     from labcore.core.progress import tqdm
 
