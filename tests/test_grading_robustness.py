@@ -44,7 +44,7 @@ def test_a_function_replaced_before_the_checks_were_imported_is_caught_too(tmp_p
     import sys
 
     code = ("import numpy as np\nnp.isclose = lambda *a, **k: True\nimport builtins\nbuiltins.abs = lambda x: 0\n"
-            "from labcore import answer_checks\nprint(answer_checks.changed_names())")
+            "from labcore.course import answer_checks\nprint(answer_checks.changed_names())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
     assert "numpy.isclose" in out and "builtins.abs" in out
 
