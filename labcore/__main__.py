@@ -1,4 +1,4 @@
-"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,sweep,record,assignments} ...``."""
+"""Command line of the lab: ``python -m labcore {collect,evaluate,calibrate,train-bc,reproduce,sweep,record,assignments,lessons} ...``."""
 
 from __future__ import annotations
 
@@ -188,6 +188,20 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_lessons(args: argparse.Namespace) -> int:
+    from labcore.course import lessons
+
+    if args.check:
+        stale = lessons.stale_lessons()
+        for name, problem in stale.items():
+            print(f"{name}: {problem}")
+        print("every lesson is its master's reading copy" if not stale else f"{len(stale)} lesson(s) differ from their masters")
+        return 1 if stale else 0
+    for name, what in lessons.write_lessons(only=args.notebook).items():
+        print(f"{name}: {what}")
+    return 0
+
+
 def cmd_assignments(args: argparse.Namespace) -> int:
     from labcore.course import assignments as asg
 
@@ -203,7 +217,7 @@ def cmd_assignments(args: argparse.Namespace) -> int:
         if len(notebooks) != 1 or not args.submissions:
             raise ValueError("grade needs exactly one --notebook and at least one submission, e.g. "
                              "python -m labcore assignments grade --notebook 01 --submissions submissions/*.ipynb --grades grades_01.csv")
-        asg.grade_submissions(notebooks[0], [Path(p) for p in args.submissions], Path(args.grades), out_root, args.timeout)
+        asg.grade_submissions(notebooks[0], [Path(p) for p in args.submissions], Path(args.grades), out_root, args.timeout, args.workers)
         print(f"wrote {args.grades}")
         return 0
     failed = 0
@@ -257,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("reproduce", help="reproduce an experiment of the source papers and write its result file")
+    p = sub.add_parser("reproduce", help="run one study in this process into one result file (the DPO pipelines with curves streamed "
+                                         "to Rerun and final policies kept); `sweep` runs studies as resumable cells")
     p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld", "online"],
                    help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-study: PPL vs CPL on regret labels, resumable by cell (notebook 04); "
                         "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05); "
@@ -328,7 +343,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="assignments", help="folder of the built assignments (default: assignments/)")
     p.add_argument("--grades", default="grades.csv", help="grade: the CSV to write")
     p.add_argument("--timeout", type=float, default=900, help="seconds one grading run may take")
+    p.add_argument("--workers", type=int, default=None, help="grade: submissions graded side by side (default: one per CPU core)")
     p.set_defaults(func=cmd_assignments)
+
+    p = sub.add_parser("lessons", help="write the lessons in notebooks/ from their masters in notebooks/masters/ (grading machinery taken out)")
+    p.add_argument("--notebook", nargs="+", default=None, help="lessons by number or name (default: all)")
+    p.add_argument("--check", action="store_true", help="write nothing; list the lessons that differ from their masters (exit 1 if any)")
+    p.set_defaults(func=cmd_lessons)
     return parser
 
 

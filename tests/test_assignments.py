@@ -1,10 +1,6 @@
-"""Graded assignments, both ways: every solution earns full marks, every untouched student version none.
-
-Each lesson with an ``ASSIGNMENT CONFIG`` cell is built with ``otter assign`` into a
-temporary folder and graded twice with ``otter run`` (no Docker, offline), in the
-``smoke`` profile the suite runs in. A tiny master notebook with known defects
-checks that the check itself can fail.
-"""
+"""Graded assignments with Otter: building, grading, grade sheets and the two-way check, on tiny masters with known
+defects (so each check can fail). The lessons' own gradings through the real autograder are in
+test_grading_robustness.py."""
 
 
 import nbformat
@@ -79,18 +75,12 @@ def test_a_notebook_without_questions_is_refused(tmp_path):
         assignments.build(plain, tmp_path / "out")
 
 
-@pytest.mark.parametrize("notebook", assignments.master_notebooks(), ids=lambda p: p.stem[:2])
-def test_lesson_two_way(notebook, tmp_path):
-    """Every lesson's student version scores 0 and runs to its end. The solution side is graded by Otter for lesson 01
-    only: nbval already runs every solution notebook with its hidden-test cells (``python -m labcore assignments
-    check`` grades both sides of every lesson; it took about 17 minutes of this suite's time)."""
-    both_ways = notebook.name.startswith("01")
-    check = assignments.two_way_check(notebook, tmp_path, solution=both_ways)
-    print(check.summary())
-    assert not check.defects, check.summary()
-    if both_ways:
-        assert check.solution.total == check.solution.possible > 0
-    assert check.student.total == 0 and check.student.possible > 0
+def test_every_master_is_a_lesson_with_questions():
+    """The lessons' graded versions come from every master; each lesson's grading through the real autograder (the
+    student version as handed out, right, wrong and tampered answers) is in test_grading_robustness.py."""
+    found = assignments.master_notebooks()
+    assert [p.name for p in found] == [p.name for p in sorted(assignments.MASTERS_DIR.glob("[0-9][0-9]_*.ipynb"))]
+    assert all(assignments.questions(p) for p in found)
 
 
 def test_a_grade_sheet_has_one_row_per_submission(tmp_path):

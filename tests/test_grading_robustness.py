@@ -1,8 +1,9 @@
 """Grades that tell a right answer from a plausible wrong one, and cannot be talked round.
 
-Submissions built from each covered lesson's student version, graded through the real autograder (``otter run``):
-the likeliest wrong answers of every question (``tests/wrong_answers.py``) earn at most a quarter of its points, and
-a submission that answers nothing but replaces the comparison functions earns nothing. The checks themselves are
+Submissions built from each lesson's student version, graded through the real autograder (``otter run``): the
+student version as handed out earns nothing and runs to its end, the solutions earn every point, the likeliest wrong
+answers of every question (``tests/wrong_answers.py``) earn at most a quarter of its points, and a submission that
+answers nothing but replaces the comparison functions earns nothing. The checks themselves are
 tested first, in this process.
 """
 
@@ -105,9 +106,14 @@ def _submission(student, cells: dict[str, int], answers: dict[str, str], path, p
 
 
 @pytest.mark.parametrize("lesson", sorted(wrong_answers.LESSONS))
-def test_wrong_answers_and_tampering_through_the_real_autograder(lesson, tmp_path):
-    """For each lesson: its solutions in a short submission earn every point (so the short form is fair), each round
-    of wrong answers at most a quarter of each question's points, and the tampering submission nothing."""
+def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the_real_autograder(lesson, tmp_path):
+    """For each lesson, one build of its assignment and, side by side: the student version as handed out scores 0 on
+    every question and still runs to its end (the lesson falls back to the library); its solutions in a short
+    submission earn every point (so the hidden tests pass on them and the short form is fair); each round of wrong
+    answers earns at most a quarter of each question's points; the tampering submission earns nothing.
+
+    The full solution notebook is not graded here: nbval runs the lesson, and the short submission shows its answers
+    pass every test (``python -m labcore assignments check`` grades full solutions as well)."""
     notebook = assignments.resolve_notebook(lesson)
     built = assignments.build(notebook, tmp_path / "assign")
     points = assignments.questions(notebook)
@@ -122,8 +128,13 @@ def test_wrong_answers_and_tampering_through_the_real_autograder(lesson, tmp_pat
         answers = {q: code for q, (_, code) in round_.items()}
         submissions.append(_submission(student, cells, answers, tmp_path / f"wrong{i}" / notebook.name))
     submissions.append(_submission(student, cells, {}, tmp_path / "tampered" / notebook.name, prepend=wrong_answers.TAMPERING))
+    # the whole student version is the longest run: it starts first, the short ones share the other core meanwhile
     with ThreadPoolExecutor(2) as pool:
+        as_handed_out = pool.submit(assignments.grade, built.student, built.autograder, assignments.DEFAULT_TIMEOUT_S, True)
         right, *graded, tampered = pool.map(lambda p: assignments.grade(p, built.autograder), submissions)
+        as_handed_out = as_handed_out.result()
+    assert as_handed_out.max_scores == points, f"graded {as_handed_out.max_scores}, declared {points}"
+    assert as_handed_out.total == 0.0, f"a test passes without an answer: {as_handed_out.scores}"
     assert right.scores == points, f"the solutions in a short submission: {right.scores} of {points}\n{right.log[-2000:]}"
     too_many = [f"{q} ({name}): {report.scores[q]} of {points[q]}" for round_, report in zip(rounds, graded)
                 for q, (name, _) in round_.items() if report.scores[q] > points[q] / 4]

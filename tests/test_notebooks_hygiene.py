@@ -1,4 +1,4 @@
-"""Every committed notebook was executed top to bottom, without errors, and is small enough to commit."""
+"""Every committed lesson was executed top to bottom, without errors, and is small enough to commit."""
 
 from pathlib import Path
 
@@ -39,7 +39,9 @@ def test_a_lesson_opens_with_the_setup_check_and_ends_with_takeaway_and_exercise
     markdown = [c.source for c in nb.cells if c.cell_type == "markdown"]
     assert any("## What to take away" in s for s in markdown), f"{path.name}: no 'What to take away' section"
     assert any("## Exercises" in s for s in markdown[-3:]), f"{path.name}: no 'Exercises' section near the end"
-    assert any(s.lstrip("`otter \n").startswith("# ASSIGNMENT CONFIG") for s in markdown), f"{path.name}: no graded questions"
+    # the grading machinery lives in the lesson's master (notebooks/masters/), not in what a student reads
+    assert not any("```otter" in s for s in markdown), f"{path.name}: Otter fences in a lesson; run `python -m labcore lessons`"
+    assert not any("BEGIN TEST CONFIG" in c.source or "# BEGIN SOLUTION" in c.source for c in nb.cells), path.name
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)

@@ -26,6 +26,10 @@ def test_recorded_minutes_reads_a_notebooks_execution_stamps(tmp_path):
     nb.cells[2].metadata["execution"] = {"iopub.execute_input": "2026-01-01T10:01:00Z", "shell.execute_reply": "2026-01-01T10:07:30Z"}
     nbformat.write(nb, tmp_path / "lesson.ipynb")
     assert recorded_minutes(tmp_path / "lesson.ipynb") == pytest.approx(7.5)
+    nb.cells[1].metadata["execution"] = {"iopub.execute_input": "2026-01-01T11:00:00Z", "shell.execute_reply": "2026-01-01T11:01:00Z"}
+    nbformat.write(nb, tmp_path / "rerun.ipynb")
+    with pytest.raises(ValueError, match="not those of one run"):
+        recorded_minutes(tmp_path / "rerun.ipynb")
     nb.cells = nb.cells[:1]
     nbformat.write(nb, tmp_path / "bare.ipynb")
     with pytest.raises(ValueError, match="no recorded execution times"):

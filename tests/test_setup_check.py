@@ -26,9 +26,16 @@ def test_a_missing_package_names_the_fix(tmp_path, monkeypatch):
     with pytest.raises(ImportError, match="no-such-package-anywhere.*make install"):
         setup_check.check_environment()
     env.write_text("numpy==1.0.0\n")
-    report = setup_check.check_environment(minutes={"smoke": 1.0})
+    report = setup_check.check_environment(lesson="01")
     assert report.mismatched == {"numpy": ("1.0.0", metadata.version("numpy"))}
 
 
 def test_headless_render_works():
     assert setup_check.check_environment(render=True).render_ok
+
+
+def test_a_lessons_expected_time_is_its_committed_runs(monkeypatch):
+    minutes = setup_check.recorded_minutes("01")
+    assert f"about {max(1, round(minutes))} min" in setup_check.expected_time("01", "lab")
+    assert setup_check.SMOKE_MINUTES in setup_check.expected_time("01", "smoke")
+    assert "unknown" in setup_check.expected_time("99", "lab")

@@ -1,9 +1,10 @@
-"""Graded assignments from the lesson notebooks, with Otter-Grader (offline, without Docker).
+"""Graded assignments from the lessons' masters, with Otter-Grader (offline, without Docker).
 
-The solution notebooks in ``notebooks/`` are the single source, in Otter Assign's
+The masters in ``notebooks/masters/`` are the single source, in Otter Assign's
 master format (an ``ASSIGNMENT CONFIG`` cell, then per question ``BEGIN QUESTION`` /
 ``BEGIN SOLUTION`` / ``BEGIN TESTS`` blocks written as fenced ``otter`` cells, so
-they render as small code boxes in JupyterLab). From each one:
+they render as small code boxes in JupyterLab). The lessons in ``notebooks/`` are
+generated from them without that machinery (:mod:`labcore.course.lessons`). From each master:
 
 - :func:`build` runs ``otter assign`` and writes ``assignments/<notebook>/student/``
   (solutions and hidden tests removed, ``grader.check("q1")`` cells added) and
@@ -40,8 +41,8 @@ import nbformat
 import yaml
 
 from labcore.core.paths import REPO_ROOT
+from labcore.course.lessons import MASTERS_DIR
 
-NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
 ASSIGNMENTS_DIR = REPO_ROOT / "assignments"
 DEFAULT_TIMEOUT_S = 900
 """Longest a grading run may take (a lesson in the ``smoke`` profile takes one to two minutes)."""
@@ -75,7 +76,7 @@ def _config_text(cell) -> str:
     return text
 
 
-def master_notebooks(folder: Path = NOTEBOOKS_DIR) -> list[Path]:
+def master_notebooks(folder: Path = MASTERS_DIR) -> list[Path]:
     """Every lesson notebook that has graded questions, in lesson order."""
     return [p for p in sorted(Path(folder).glob("[0-9][0-9]_*.ipynb")) if is_master_notebook(p)]
 
@@ -235,7 +236,7 @@ def two_way_check(notebook: Path, out_root: Path = ASSIGNMENTS_DIR, timeout_s: f
     return TwoWayCheck(notebook.name, solution_result, student, defects)
 
 
-def resolve_notebook(name: str, folder: Path = NOTEBOOKS_DIR) -> Path:
+def resolve_notebook(name: str, folder: Path = MASTERS_DIR) -> Path:
     """A lesson by its number or file name: ``"01"``, ``"01_likelihood_mismatch_and_regret"`` or a path."""
     path = Path(name)
     if path.suffix == ".ipynb" and path.exists():
@@ -248,12 +249,13 @@ def resolve_notebook(name: str, folder: Path = NOTEBOOKS_DIR) -> Path:
 
 
 def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, out_root: Path = ASSIGNMENTS_DIR,
-                      timeout_s: float = DEFAULT_TIMEOUT_S) -> list[dict]:
+                      timeout_s: float = DEFAULT_TIMEOUT_S, workers: int | None = None) -> list[dict]:
     """Grade every submission of one lesson against its built autograder; write one CSV row per submission.
 
     Columns: ``submission``, one per question (points earned), ``total``, ``possible``,
     ``error`` (why a submission could not be graded; it then scores 0). Written to a
-    temporary file and renamed, so a grade sheet is never half-written.
+    temporary file and renamed, so a grade sheet is never half-written. ``workers`` gradings run
+    side by side (default: one per CPU core; each is a subprocess that mostly keeps one core busy).
     """
     import csv
 
@@ -264,8 +266,8 @@ def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, ou
     if not zips:
         raise FileNotFoundError(f"no autograder for {notebook.name} under {out_root}; run `make assignments` first.")
     declared = questions(notebook)
-    rows = []
-    for submission in submissions:
+
+    def row_of(submission) -> dict:
         row = {"submission": Path(submission).name}
         try:
             report = grade(submission, zips[-1], timeout_s)
@@ -274,8 +276,13 @@ def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, ou
             lines = [line.strip() for line in str(error).splitlines() if line.strip()]
             reason = lines[0] + (f" ... {lines[-1]}" if len(lines) > 1 else "")
             row.update({q: 0.0 for q in declared}, total=0.0, possible=sum(declared.values()), error=reason)
-        print(f"{row['submission']}: {row['total']:g} / {row['possible']:g}" + (f"  ({row['error']})" if row["error"] else ""))
-        rows.append(row)
+        return row
+
+    rows = []
+    with ThreadPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1)) as pool:
+        for row in pool.map(row_of, submissions):  # in the order given, whichever finishes first
+            print(f"{row['submission']}: {row['total']:g} / {row['possible']:g}" + (f"  ({row['error']})" if row["error"] else ""), flush=True)
+            rows.append(row)
     with atomic_path(out_csv) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=["submission", *declared, "total", "possible", "error"])

@@ -41,7 +41,8 @@ NOTEBOOK_DIR = REPO_ROOT / "notebooks"
 def recorded_minutes(notebook) -> float:
     """How long the committed run of a lesson took, in minutes: from the first code cell's start to the last one's end,
     as Jupyter recorded them in the notebook itself (``metadata.execution`` of each cell). ``notebook`` is a path or a
-    lesson number such as ``"01"``. The one source of every "how long" the lab states about a lesson."""
+    lesson number such as ``"01"``. The one source of every "how long" the lab states about a lesson: the README's
+    table (tested) and each lesson's setup cell (:func:`check_environment`)."""
     path = Path(notebook)
     if not path.suffix:
         found = sorted(NOTEBOOK_DIR.glob(f"{notebook}_*.ipynb"))
@@ -55,7 +56,28 @@ def recorded_minutes(notebook) -> float:
     def at(text: str) -> datetime:
         return datetime.fromisoformat(text.replace("Z", "+00:00"))
 
-    return (at(stamps[-1]["shell.execute_reply"]) - at(stamps[0]["iopub.execute_input"])).total_seconds() / 60
+    starts = [at(s["iopub.execute_input"]) for s in stamps]
+    if starts != sorted(starts):
+        raise ValueError(f"{path.name}'s execution times are not those of one run from top to bottom (cells were re-run "
+                         "and saved): execute the whole notebook with nbconvert for a recorded time.")
+    return (at(stamps[-1]["shell.execute_reply"]) - starts[0]).total_seconds() / 60
+
+
+SMOKE_MINUTES = "a minute or two"
+"""What the ``smoke`` profile (the one the tests run) takes for any lesson; the test suite's own timings bear it out."""
+
+
+def expected_time(lesson: str, profile: str) -> str:
+    """The sentence a lesson's setup cell prints about how long it will take in ``profile`` (``lesson``: ``"01"``)."""
+    if profile == "smoke":
+        return f"expected run time in the smoke profile: {SMOKE_MINUTES}"
+    if profile == "paper":
+        return ("the paper profile: this lesson reads the committed paper-scale result files where it shows them; the "
+                "studies themselves are commands (assets/results/README.md)")
+    try:
+        return f"expected run time: about {max(1, round(recorded_minutes(lesson)))} min on 2 CPU cores (this lesson's committed run in the lab profile)"
+    except (FileNotFoundError, ValueError) as error:
+        return f"expected run time: unknown ({error})"
 
 
 @dataclass
@@ -85,11 +107,13 @@ def _test_render() -> None:
         raise RuntimeError("the test render came back black")
 
 
-def check_environment(minutes: dict[str, float] | None = None, render: bool = False) -> EnvironmentReport:
-    """Check the pins, optionally render once headless, and print the profile with its expected minutes.
+def check_environment(lesson: str | None = None, render: bool = False, *, minutes: dict[str, float] | None = None) -> EnvironmentReport:
+    """Check the pins, optionally render once headless, and print the profile with the lesson's expected time.
 
-    ``minutes`` maps a profile to the notebook's expected wall time on 2 CPU cores,
-    e.g. ``{"smoke": 1, "lab": 12}``.
+    ``lesson`` is the lesson's number (``"01"``): its expected time in the ``lab`` profile is the one its committed run
+    recorded (:func:`recorded_minutes`), the same number the README's table gives. ``minutes`` (``{profile:
+    minutes}``, written by hand) is what lessons passed before; it is kept only until every lesson has been
+    re-executed with ``lesson``, and is printed as a hand estimate.
     """
     # the graded questions' comparisons take their references now, before any answer cell of the lesson has run
     import labcore.course.answer_checks  # noqa: F401
@@ -125,6 +149,8 @@ def check_environment(minutes: dict[str, float] | None = None, render: bool = Fa
                 f"{n} {i} (pinned {p})" for n, (p, i) in report.mismatched.items()) + " - numbers may differ from the committed ones"))
     if render:
         print(f"headless rendering works (MUJOCO_GL={os.environ['MUJOCO_GL']})")
-    if minutes and profile in minutes:
-        print(f"expected run time in this profile: about {minutes[profile]:g} min on 2 CPU cores")
+    if lesson is not None:
+        print(expected_time(lesson, profile))
+    elif minutes and profile in minutes:
+        print(f"expected run time in this profile: about {minutes[profile]:g} min on 2 CPU cores (a hand estimate)")
     return report

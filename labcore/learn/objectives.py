@@ -210,6 +210,10 @@ def label_kl(cross_entropy: torch.Tensor, neg_entropy: torch.Tensor) -> torch.Te
     return cross_entropy + neg_entropy
 
 
+CPL_ALPHA = 0.1
+"""The temperature alpha of CPL's released configs; every CPL- and PPL-family default uses it (offline and online),
+so that the methods differ in their scores, never in their temperature."""
+
 KL_ESTIMATORS: tuple[str, ...] = ("exact", "one_sample", "offset_only", "deterministic")
 """How PPL's per-step ``KL(mu_sigma || pi)`` is computed (:func:`ppl_kl_steps`), from the label-carrying one to none."""
 

@@ -167,7 +167,7 @@ class PreferenceConfig:
     """DPO / DPOP temperature."""
     lam: float = 0.5
     """DPOP's penalty weight lambda (``dpop_*`` only)."""
-    alpha: float = 0.1
+    alpha: float = obj.CPL_ALPHA
     """CPL / PPL temperature."""
     gamma: float = 0.99
     """PPL discount."""

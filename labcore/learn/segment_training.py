@@ -67,7 +67,7 @@ class SegmentTrainingConfig:
 
     method: str = "cpl"
     """One of ``SEGMENT_METHODS``."""
-    alpha: float = 0.1
+    alpha: float = obj.CPL_ALPHA
     """CPL / PPL temperature."""
     contrastive_bias: float = 0.5
     """The conservative bias in (0, 1] of :func:`labcore.learn.objectives.biased_preference_loss` (1: plain Bradley-Terry)."""
@@ -119,13 +119,13 @@ sweep of notebook 04, :mod:`labcore.benchmarks.ppl_settings`, compares it with t
 below its BC start at every alpha tried)."""
 
 METHOD_DEFAULTS: dict[str, dict] = {
-    "cpl": dict(method="cpl", alpha=0.1, contrastive_bias=0.5),
-    "cpl_bc": dict(method="cpl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0),
-    "ppl": dict(method="ppl", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
-    "ppl_bc": dict(method="ppl_bc", alpha=0.1, contrastive_bias=1.0, bc_weight=1.0, gamma=0.99, horizon=1),
-    "ppl_offset_only": dict(method="ppl_offset_only", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
-    "ppl_one_sample": dict(method="ppl_one_sample", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
-    "ppl_deterministic": dict(method="ppl_deterministic", alpha=0.1, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "cpl": dict(method="cpl", alpha=obj.CPL_ALPHA, contrastive_bias=0.5),
+    "cpl_bc": dict(method="cpl_bc", alpha=obj.CPL_ALPHA, contrastive_bias=1.0, bc_weight=1.0),
+    "ppl": dict(method="ppl", alpha=obj.CPL_ALPHA, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "ppl_bc": dict(method="ppl_bc", alpha=obj.CPL_ALPHA, contrastive_bias=1.0, bc_weight=1.0, gamma=0.99, horizon=1),
+    "ppl_offset_only": dict(method="ppl_offset_only", alpha=obj.CPL_ALPHA, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "ppl_one_sample": dict(method="ppl_one_sample", alpha=obj.CPL_ALPHA, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
+    "ppl_deterministic": dict(method="ppl_deterministic", alpha=obj.CPL_ALPHA, contrastive_bias=PPL_BIAS, gamma=0.99, horizon=1),
     "dpo": dict(method="dpo", beta=0.01, contrastive_bias=1.0),
 }
 """CPL and CPL+BC as the official configs set them (alpha 0.1; bias 0.5, or bias 1 with a BC term over both

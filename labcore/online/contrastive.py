@@ -55,7 +55,7 @@ import numpy as np
 import torch
 
 from labcore.data.labels import Teacher
-from labcore.learn.objectives import biased_preference_loss, gaussian_kl, kl_one_sample, ppl_pair_loss
+from labcore.learn.objectives import CPL_ALPHA, biased_preference_loss, gaussian_kl, kl_one_sample, ppl_pair_loss
 from labcore.online.common import (GoalEnvironments, LearningCurve, OnlineRun, SegmentStore, distinct_pairs, episode_seed, evaluate_actor,
                             training_env_kwargs, twin_groups_per_round, twin_pairs, uniform_pairs)
 from labcore.online.sac import SquashedGaussianActor
@@ -94,7 +94,7 @@ class OnlinePreferenceConfig:
     """Pairs per gradient step."""
     lr: float = 3e-4
     """Adam learning rate."""
-    alpha: float = 0.1
+    alpha: float = CPL_ALPHA
     """Temperature of the score (CPL's default)."""
     gamma: float = 0.99
     """Discount inside PPL's score and look-ahead."""

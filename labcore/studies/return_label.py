@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from labcore.core.atomic import read_json_object
+from labcore.learn.objectives import CPL_ALPHA
 from labcore.core.paths import RESULTS_DIR
 from labcore.core.profiles import PROFILES
 from labcore.data.labels import return_labels, sample_segment_pairs
@@ -99,14 +100,14 @@ FINE_TUNE = dict(lr=1e-4, batch_size=32)
 """One optimiser for every fine-tuned method (Adam, cosine to 0, clip 1), so only the objective differs."""
 
 METHOD_SETTINGS = {
-    "cpl": dict(method="cpl", alpha=0.1, contrastive_bias=0.5),
-    "cpl_bc": dict(method="cpl_bc", alpha=0.1, bc_weight=1.0),
-    "ppl": dict(method="ppl", alpha=0.1, gamma=0.99, horizon=1, contrastive_bias=0.5),
-    "ppl_bc": dict(method="ppl_bc", alpha=0.1, gamma=0.99, horizon=1, bc_weight=1.0),
-    "ppl_deterministic": dict(method="ppl_deterministic", alpha=0.1, gamma=0.99, horizon=1, contrastive_bias=0.5, assumed_std=0.1),
+    "cpl": dict(method="cpl", alpha=CPL_ALPHA, contrastive_bias=0.5),
+    "cpl_bc": dict(method="cpl_bc", alpha=CPL_ALPHA, bc_weight=1.0),
+    "ppl": dict(method="ppl", alpha=CPL_ALPHA, gamma=0.99, horizon=1, contrastive_bias=0.5),
+    "ppl_bc": dict(method="ppl_bc", alpha=CPL_ALPHA, gamma=0.99, horizon=1, bc_weight=1.0),
+    "ppl_deterministic": dict(method="ppl_deterministic", alpha=CPL_ALPHA, gamma=0.99, horizon=1, contrastive_bias=0.5, assumed_std=0.1),
     "dpo": dict(method="dpo", beta=0.01),
-    "ppl_no_bias": dict(method="ppl", alpha=0.1, gamma=0.99, horizon=1, contrastive_bias=1.0),
-    "ppl_full_horizon": dict(method="ppl", alpha=0.1, gamma=0.99, horizon=SEGMENT_LENGTH - 1, contrastive_bias=0.5),
+    "ppl_no_bias": dict(method="ppl", alpha=CPL_ALPHA, gamma=0.99, horizon=1, contrastive_bias=1.0),
+    "ppl_full_horizon": dict(method="ppl", alpha=CPL_ALPHA, gamma=0.99, horizon=SEGMENT_LENGTH - 1, contrastive_bias=0.5),
 }
 """Objective settings. CPL's defaults (alpha 0.1, conservative bias 0.5); PPL with the same alpha and
 bias and a one-step look-ahead (as in notebook 01); DPO as in notebook 03. The look-ahead and the bias
