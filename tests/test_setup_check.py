@@ -38,4 +38,5 @@ def test_a_lessons_expected_time_is_its_committed_runs(monkeypatch):
     minutes = setup_check.recorded_minutes("01")
     assert f"about {max(1, round(minutes))} min" in setup_check.expected_time("01", "lab")
     assert setup_check.SMOKE_MINUTES in setup_check.expected_time("01", "smoke")
+    assert "not recorded" in setup_check.expected_time("01", "paper")
     assert "unknown" in setup_check.expected_time("99", "lab")

@@ -72,8 +72,8 @@ def expected_time(lesson: str, profile: str) -> str:
     if profile == "smoke":
         return f"expected run time in the smoke profile: {SMOKE_MINUTES}"
     if profile == "paper":
-        return ("the paper profile: this lesson reads the committed paper-scale result files where it shows them; the "
-                "studies themselves are commands (assets/results/README.md)")
+        return ("expected run time in the paper profile: not recorded (a lesson at the papers' scale can take hours; the "
+                "studies are commands that write result files, assets/results/README.md)")
     try:
         return f"expected run time: about {max(1, round(recorded_minutes(lesson)))} min on 2 CPU cores (this lesson's committed run in the lab profile)"
     except (FileNotFoundError, ValueError) as error:
