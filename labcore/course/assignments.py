@@ -41,7 +41,7 @@ import nbformat
 import yaml
 
 from labcore.core.paths import REPO_ROOT
-from labcore.course.lessons import MASTERS_DIR
+from labcore.course.lessons import MASTERS_DIR, otter_text
 
 ASSIGNMENTS_DIR = REPO_ROOT / "assignments"
 DEFAULT_TIMEOUT_S = 900
@@ -64,16 +64,7 @@ def _otter() -> list[str]:
 def is_master_notebook(path: Path) -> bool:
     """Whether the notebook carries an Otter ``ASSIGNMENT CONFIG`` cell (and so has graded questions)."""
     nb = nbformat.read(path, as_version=4)
-    return any(_config_text(cell).startswith("# ASSIGNMENT CONFIG") for cell in nb.cells)
-
-
-def _config_text(cell) -> str:
-    text = cell.source.strip()
-    if cell.cell_type == "markdown" and text.startswith("```otter"):
-        text = text[len("```otter"):].strip()
-        if text.endswith("```"):
-            text = text[:-3].strip()
-    return text
+    return any(otter_text(cell).startswith("# ASSIGNMENT CONFIG") for cell in nb.cells)
 
 
 def master_notebooks(folder: Path = MASTERS_DIR) -> list[Path]:
@@ -86,7 +77,7 @@ def questions(path: Path, manual: bool = False) -> dict[str, float]:
     nb = nbformat.read(path, as_version=4)
     found = {}
     for cell in nb.cells:
-        text = _config_text(cell)
+        text = otter_text(cell)
         if text.startswith("# BEGIN QUESTION"):
             config = yaml.safe_load(text[len("# BEGIN QUESTION"):]) or {}
             if "name" not in config:

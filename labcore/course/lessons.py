@@ -32,13 +32,27 @@ _MARKER_LINE = re.compile(r"^\s*#\s*(BEGIN|END) SOLUTION\s*$")
 _BLOCKS_DROPPED = ("TESTS", "PROMPT")
 
 
+def _is_fence(cell) -> bool:
+    return cell.cell_type == "markdown" and cell.source.strip().startswith("```otter")
+
+
+def otter_text(cell) -> str:
+    """What a fenced ``otter`` markdown cell says inside its fence (``"# BEGIN QUESTION\nname: q1"``); any other
+    cell's stripped source."""
+    text = cell.source.strip()
+    if _is_fence(cell):
+        text = text[len("```otter"):].strip()
+        if text.endswith("```"):
+            text = text[:-3].strip()
+    return text
+
+
 def otter_directive(cell) -> str | None:
     """The directive of a fenced ``otter`` markdown cell (``"# BEGIN QUESTION"``, ``"# END TESTS"``, ...), else None."""
-    text = cell.source.strip()
-    if cell.cell_type != "markdown" or not text.startswith("```otter"):
+    if not _is_fence(cell):
         return None
-    first = text[len("```otter"):].strip().splitlines()
-    return first[0].strip() if first else ""
+    lines = otter_text(cell).splitlines()
+    return lines[0].strip() if lines else ""
 
 
 def is_test_cell(cell) -> bool:
@@ -52,7 +66,7 @@ def lesson_from_master(master: nbformat.NotebookNode) -> nbformat.NotebookNode:
     the code. The cells kept are copied with their outputs, so an executed master gives an executed lesson."""
     lesson = copy.deepcopy(master)
     kept, inside = [], None
-    for cell in master.cells:
+    for cell in lesson.cells:
         directive = otter_directive(cell)
         if directive is not None:
             for block in _BLOCKS_DROPPED:
@@ -63,7 +77,6 @@ def lesson_from_master(master: nbformat.NotebookNode) -> nbformat.NotebookNode:
             continue
         if inside or is_test_cell(cell):
             continue
-        cell = copy.deepcopy(cell)
         if cell.cell_type == "code":
             cell.source = "\n".join(line for line in cell.source.split("\n") if not _MARKER_LINE.match(line))
         kept.append(cell)
