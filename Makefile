@@ -44,7 +44,7 @@ browser:
 		|| echo "could not install chromium (apt-get failed): tests/test_browser.py will fail; install it by hand"; }
 
 test: install browser
-	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest
+	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest -n auto
 
 assignments: install
 	$(BIN)/python -m labcore assignments build --out assignments

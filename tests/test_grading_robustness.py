@@ -17,6 +17,7 @@ import pytest
 import wrong_answers
 from labcore.course import answer_checks
 from labcore.course import assignments
+from labcore.course.lessons import LESSONS_DIR
 
 
 def test_close_follows_numpys_rule_without_broadcasting_or_nan():
@@ -105,15 +106,73 @@ def _submission(student, cells: dict[str, int], answers: dict[str, str], path, p
     return path
 
 
+#: The lesson whose student version is also graded whole, as handed out (the longest of these runs: a second smoke
+#: run of the lesson beside nbval's). For the others the test shows the same thing from the cells: the student
+#: version is the lesson with stubs in the answer cells, and every later use of an answer goes through
+#: ``use_answer``, which falls back on a stub (tests/test_exercises.py). ``python -m labcore assignments check``
+#: runs every student version whole.
+RUN_WHOLE = ("01",)
+
+
+def _otter_cell(source: str) -> bool:
+    return source.startswith("# Initialize Otter") or re.fullmatch(r'grader\.check\("\w+"\)', source) is not None
+
+
+def student_version_problems(lesson_nb, student, cells: dict[str, int]) -> list[str]:
+    """Why the student version might not run to its end where the lesson does (nbval runs the lesson): a code cell
+    other than Otter's and the answer stubs that is not the lesson's, or an answer used without ``use_answer``."""
+    problems = []
+    answer_at = {index: question for question, index in cells.items()}
+    lesson_code = [c.source.strip() for c in lesson_nb.cells if c.cell_type == "code"]
+    student_code = [(i, c.source.strip()) for i, c in enumerate(student.cells)
+                    if c.cell_type == "code" and not _otter_cell(c.source.strip())]
+    if len(student_code) != len(lesson_code):
+        problems.append(f"{len(student_code)} code cells besides Otter's, the lesson has {len(lesson_code)}")
+    for (i, source), expected in zip(student_code, lesson_code):
+        if i in answer_at:
+            if _defined(source) != _defined(expected):
+                problems.append(f"{answer_at[i]}: the stub defines {_defined(source)}, the lesson {_defined(expected)}")
+        elif source != expected:
+            problems.append(f"student cell {i} differs from the lesson's: {source[:80]!r}")
+    for question, index in cells.items():
+        name = _defined(student.cells[index].source)[0]
+        for i, cell in enumerate(student.cells):
+            if i == index or cell.cell_type != "code":
+                continue
+            bare = re.sub(rf"use_answer\(\s*{name}\b", "", cell.source)
+            if re.search(rf"(?<![\w.\"']){name}\b", bare):  # not lib.name (the reference), not name="name"
+                problems.append(f"{question}: cell {i} uses {name} without use_answer (a stub would stop the lesson)")
+    return problems
+
+
+def test_the_structural_check_finds_a_changed_cell_and_an_answer_used_directly():
+    def notebook(*sources):
+        return nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(s) for s in sources])
+
+    otter, check = '# Initialize Otter\nimport otter\ngrader = otter.Notebook("x.ipynb")', 'grader.check("q1")'
+    through, direct = "g = use_answer(f, lib.f, 1.0)\nprint(g(2))", "g = use_answer(f, lib.f, 1.0)\nprint(f(2))"
+    lesson = notebook("import numpy as np", "def f(x):\n    return 2 * x", through)
+    assert student_version_problems(lesson, notebook(otter, "import numpy as np", "def f(x):\n    ...", check, through),
+                                    {"q1": 2}) == []
+    lesson_direct = notebook("import numpy as np", "def f(x):\n    return 2 * x", direct)
+    found = student_version_problems(lesson_direct, notebook(otter, "import numpy as np", "def f(x):\n    ...", check,
+                                                             direct), {"q1": 2})
+    assert found == ["q1: cell 4 uses f without use_answer (a stub would stop the lesson)"]
+    found = student_version_problems(lesson, notebook(otter, "import numpy", "def f(x):\n    ...", check, through),
+                                     {"q1": 2})
+    assert found == ["student cell 1 differs from the lesson's: 'import numpy'"]
+
+
 @pytest.mark.parametrize("lesson", sorted(wrong_answers.LESSONS))
 def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the_real_autograder(lesson, tmp_path):
-    """For each lesson, one build of its assignment and, side by side: the student version as handed out scores 0 on
-    every question and still runs to its end (the lesson falls back to the library); its solutions in a short
-    submission earn every point (so the hidden tests pass on them and the short form is fair); each round of wrong
-    answers earns at most a quarter of each question's points; the tampering submission earns nothing.
+    """For each lesson, one build of its assignment and, side by side: the stubs of the student version score 0 on
+    every question, and the student version runs to its end as the lesson does (whole for ``RUN_WHOLE``, from its
+    cells for the others); its solutions in a short submission earn every point (so the hidden tests pass on them
+    and the short form is fair); each round of wrong answers earns at most a quarter of each question's points; the
+    tampering submission earns nothing.
 
     The full solution notebook is not graded here: nbval runs the lesson, and the short submission shows its answers
-    pass every test (``python -m labcore assignments check`` grades full solutions as well)."""
+    pass every test (``python -m labcore assignments check`` grades full solutions and student versions as well)."""
     notebook = assignments.resolve_notebook(lesson)
     built = assignments.build(notebook, tmp_path / "assign")
     points = assignments.questions(notebook)
@@ -122,19 +181,22 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
     master, student = nbformat.read(notebook, 4), nbformat.read(built.student, 4)
     solutions = {q: _solution_code(master, i) for q, i in _answer_cells(master).items()}
     cells = _student_cells(master, student)
+    assert student_version_problems(nbformat.read(LESSONS_DIR / notebook.name, 4), student, cells) == []
     rounds = wrong_answers.rounds(wrong)
-    submissions = [_submission(student, cells, solutions, tmp_path / "right" / notebook.name)]
+    submissions = [_submission(student, cells, solutions, tmp_path / "right" / notebook.name),
+                   _submission(student, cells, {}, tmp_path / "stubs" / notebook.name)]
     for i, round_ in enumerate(rounds):
         answers = {q: code for q, (_, code) in round_.items()}
         submissions.append(_submission(student, cells, answers, tmp_path / f"wrong{i}" / notebook.name))
     submissions.append(_submission(student, cells, {}, tmp_path / "tampered" / notebook.name, prepend=wrong_answers.TAMPERING))
-    # the whole student version is the longest run: it starts first, the short ones share the other core meanwhile
     with ThreadPoolExecutor(2) as pool:
-        as_handed_out = pool.submit(assignments.grade, built.student, built.autograder, assignments.DEFAULT_TIMEOUT_S, True)
-        right, *graded, tampered = pool.map(lambda p: assignments.grade(p, built.autograder), submissions)
-        as_handed_out = as_handed_out.result()
-    assert as_handed_out.max_scores == points, f"graded {as_handed_out.max_scores}, declared {points}"
-    assert as_handed_out.total == 0.0, f"a test passes without an answer: {as_handed_out.scores}"
+        # the whole student version is the longest run: it starts first, the short ones share the other core meanwhile
+        whole = (pool.submit(assignments.grade, built.student, built.autograder, assignments.DEFAULT_TIMEOUT_S, True)
+                 if lesson in RUN_WHOLE else None)
+        right, stubs, *graded, tampered = pool.map(lambda p: assignments.grade(p, built.autograder), submissions)
+    for report in (stubs,) + ((whole.result(),) if whole is not None else ()):
+        assert report.max_scores == points, f"graded {report.max_scores}, declared {points}"
+        assert report.total == 0.0, f"a test passes without an answer: {report.scores}"
     assert right.scores == points, f"the solutions in a short submission: {right.scores} of {points}\n{right.log[-2000:]}"
     too_many = [f"{q} ({name}): {report.scores[q]} of {points[q]}" for round_, report in zip(rounds, graded)
                 for q, (name, _) in round_.items() if report.scores[q] > points[q] / 4]
