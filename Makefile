@@ -43,8 +43,11 @@ browser:
 		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium >/dev/null \
 		|| echo "could not install chromium (apt-get failed): tests/test_browser.py will fail; install it by hand"; }
 
+# Two phases: everything but the browser tests spread over the cores (pytest-xdist, tests/conftest.py says how), then
+# the browser tests alone, since a page's WebGL viewer drawn in software falls behind when another test shares its core.
 test: install browser
-	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest -n auto
+	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest -n auto --ignore=tests/test_browser.py
+	LAB_PROFILE=smoke LAB_HEADLESS=1 $(BIN)/python -m pytest tests/test_browser.py
 
 assignments: install
 	$(BIN)/python -m labcore assignments build --out assignments

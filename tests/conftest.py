@@ -11,7 +11,7 @@ SPLIT_FILES = {"test_grading_robustness.py"}
 
 #: The longest files first (tens of seconds to minutes each on 2 cores, see ``--durations``), so that no worker is
 #: left alone with one of them at the end; the rest keep pytest's order.
-LONGEST_FIRST = ("test_grading_robustness.py", "test_sweep.py", "test_browser.py", "05_robosuite_lift.ipynb",
+LONGEST_FIRST = ("test_grading_robustness.py", "test_sweep.py", "05_robosuite_lift.ipynb",
                  "07_online_preferences.ipynb", "test_assignments.py", "04_ppl_vs_cpl.ipynb", "test_policy_label_study.py",
                  "test_envs.py", "test_lift_study.py", "test_training.py")
 
@@ -30,4 +30,5 @@ def pytest_xdist_make_scheduler(config, log):
             file = nodeid.split("::", 1)[0]
             return nodeid if Path(file).name in SPLIT_FILES else file
 
+    config.option.loadscopereorder = False  # keep LONGEST_FIRST: xdist would put the files with most tests first
     return ByFile(config, log)

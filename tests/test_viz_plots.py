@@ -16,6 +16,9 @@ def test_every_method_key_of_the_lab_has_a_name_and_a_colour():
 
     keys = set(METHODS) | set(RETURN_CONTRASTS) | set(PREFERENCE_METHODS) | {"rlhf_rwr", "rlhf_ppo"}
     assert keys <= set(plots.METHOD_NAMES) and keys <= set(plots.METHOD_COLOURS)
+    shown_together = METHODS + RETURN_CONTRASTS  # the study's pictures put all of them side by side
+    colours = [plots.METHOD_COLOURS[k] for k in shown_together]
+    assert len(set(colours)) == len(colours), "every method of one picture has a colour of its own"
 
 
 def test_success_bars_draw_the_rates_and_their_intervals():
@@ -63,4 +66,19 @@ def test_learning_curves_draw_the_mean_over_seeds_on_each_axis():
     methods["pebble"] = {"curves": [curve([0.0, 0.0], [0.0, 0.0]), {**curve([0.0], [0.0]), "env_steps": [0]}]}
     with pytest.raises(ValueError, match="pebble: the seeds were evaluated at different steps"):
         plots.learning_curves(axes, methods)
+    plt.close(fig)
+
+
+def test_seed_points_draws_each_seed_and_the_interval_over_seeds():
+    fig, ax = plt.subplots()
+    methods = {"bc": {"per_seed": [{"success_rate": 0.2}, {"success_rate": 0.4}], "seed_mean": 0.3, "seed_ci95": [0.1, 0.5]},
+               "ppl": {"per_seed": [{"success_rate": 0.9}], "seed_mean": 0.9, "seed_ci95": None}}
+    drawn = plots.seed_points(ax, methods, ("bc", "cpl", "ppl"), x=2.0, width=0.5)
+    assert drawn == ["bc", "ppl"], "a method without cells leaves its place empty"
+    xs = sorted({float(x) for line in ax.lines for x in line.get_xdata()})
+    assert xs == [1.5, 2.5], "bc left of the middle, ppl right of it, cpl's place empty"
+    ys = sorted(float(y) for line in ax.lines for y in line.get_ydata())
+    assert {0.2, 0.4, 0.9} <= set(ys) and 0.3 in ys, "the seeds and the mean over them"
+    bars = [c for c in ax.collections if len(c.get_segments())]
+    assert any(np.allclose(seg[:, 1], [0.1, 0.5]) for c in bars for seg in c.get_segments()), "the interval over seeds"
     plt.close(fig)

@@ -107,13 +107,11 @@ def _test_render() -> None:
         raise RuntimeError("the test render came back black")
 
 
-def check_environment(lesson: str | None = None, render: bool = False, *, minutes: dict[str, float] | None = None) -> EnvironmentReport:
+def check_environment(lesson: str | None = None, render: bool = False) -> EnvironmentReport:
     """Check the pins, optionally render once headless, and print the profile with the lesson's expected time.
 
     ``lesson`` is the lesson's number (``"01"``): its expected time in the ``lab`` profile is the one its committed run
-    recorded (:func:`recorded_minutes`), the same number the README's table gives. ``minutes`` (``{profile:
-    minutes}``, written by hand) is what lessons passed before; it is kept only until every lesson has been
-    re-executed with ``lesson``, and is printed as a hand estimate.
+    recorded (:func:`recorded_minutes`), the same number the README's table gives.
     """
     # the graded questions' comparisons take their references now, before any answer cell of the lesson has run
     import labcore.course.answer_checks  # noqa: F401
@@ -151,6 +149,4 @@ def check_environment(lesson: str | None = None, render: bool = False, *, minute
         print(f"headless rendering works (MUJOCO_GL={os.environ['MUJOCO_GL']})")
     if lesson is not None:
         print(expected_time(lesson, profile))
-    elif minutes and profile in minutes:
-        print(f"expected run time in this profile: about {minutes[profile]:g} min on 2 CPU cores (a hand estimate)")
     return report

@@ -78,7 +78,7 @@ LEGACY_NAMES: dict[str, str] = {"ppl_one_sample": "ppl"}
 one-sample estimate; those cells (protocol version 1, files renamed from ``__ppl__`` to ``__ppl_one_sample__``, their
 content untouched, so their own ``method`` field still says ``ppl``) keep their identity: :func:`protocol` writes the
 old name into the protocol of ``ppl_one_sample``, so its hash is the one they carry."""
-PLAN_ONLY_FIELDS: tuple[str, ...] = ("headline_tasks", "headline_seeds")
+PLAN_ONLY_FIELDS: tuple[str, ...] = ("headline_tasks", "headline_seeds", "contrasts")
 """:class:`StudyScale` fields that say which cells to plan, not how a cell is computed: left out of every protocol."""
 RETURN_CONTRASTS: tuple[str, ...] = ("cpl_return", "ppl_return")
 """CPL and PPL trained on raw segment-return labels: the contrast that shows why the theory needs regret."""
@@ -133,6 +133,8 @@ class StudyScale:
     """Which methods to run."""
     contrast_tasks: tuple[str, ...] = ("bin-picking-v3", "door-open-v3")
     """Tasks that also get the return-label contrast."""
+    contrasts: tuple[str, ...] = RETURN_CONTRASTS
+    """Which return-label methods a contrast task gets (of :data:`RETURN_CONTRASTS`)."""
     feedback: str = "dense"
     """``dense`` or ``sparse`` (see :mod:`labcore.data.segment_data`)."""
     segment_length: int = 64
@@ -157,12 +159,18 @@ class StudyScale:
         """Training seeds of ``task``: ``headline_seeds`` on a headline task, else ``seeds``."""
         return max(self.seeds, self.headline_seeds) if task in self.headline_tasks else self.seeds
 
+    def methods_for(self, task: str) -> tuple[str, ...]:
+        """The methods run on ``task``: ``methods``, then ``contrasts`` on a contrast task."""
+        return self.methods + (self.contrasts if task in self.contrast_tasks else ())
+
 
 SCALES = {
     "smoke": StudyScale(tasks=("bin-picking-v3",), episodes=8, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
                         eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=()),
+    # the lesson trains CPL, PPL and CPL on return labels live on both datasets (about a minute each on 2 cores); the
+    # ablations come from committed files: benchmarks.ppl_settings at these sizes, the paper cells for all six tasks
     "lab": StudyScale(tasks=("bin-picking-v3",), episodes=150, segments_per_episode=6, bc_epochs=30, steps=1000, eval_every=250, curve_goals=20,
-                      eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_offset_only", "ppl_deterministic"), contrast_tasks=("bin-picking-v3",)),
+                      eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl"), contrast_tasks=("bin-picking-v3",), contrasts=("cpl_return",)),
     "paper": StudyScale(tasks=PPL_TASKS, episodes=400, segments_per_episode=6, bc_epochs=30, steps=2000, eval_every=500, curve_goals=25,
                         eval_seeds=2, seeds=3, headline_tasks=("bin-picking-v3", "button-press-v3", "plate-slide-v3"), headline_seeds=5),
 }
@@ -349,7 +357,7 @@ def planned_cells(scale: StudyScale, tasks=None) -> list[tuple[str, str, str, in
     tasks = tuple(tasks) if tasks else scale.tasks
     cells = []
     for task in tasks:
-        methods = scale.methods + (RETURN_CONTRASTS if task in scale.contrast_tasks else ())
+        methods = scale.methods_for(task)
         for seed in range(scale.seeds_for(task)):
             for dataset in DATASETS:
                 for method in methods:

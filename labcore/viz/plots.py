@@ -25,7 +25,7 @@ METHOD_NAMES: dict[str, str] = {
 """Display name of every method key the lab uses."""
 
 METHOD_COLOURS: dict[str, str] = {
-    "bc": "#3d405b", "dpo": "#e07a5f", "dpop_outside": "#81b29a", "dpop_inside": "#52796f",
+    "bc": "#3d405b", "dpo": "#9c6644", "dpop_outside": "#81b29a", "dpop_inside": "#52796f",
     "rlhf_rwr": "#f2cc8f", "rlhf_ppo": "#f4a261",
     "cpl": "#e07a5f", "cpl_bc": "#f2cc8f", "ppl": "#81b29a", "ppl_bc": "#2a9d8f", "ppl_deterministic": "#a8dadc",
     "ppl_offset_only": "#588157", "ppl_one_sample": "#b5c99a",
@@ -57,6 +57,34 @@ def success_bars(ax, methods: Mapping[str, Mapping], title: str = "", order: Seq
     ax.set_ylabel("success (Wilson 95%)")
     if title:
         ax.set_title(title, fontsize=10)
+
+
+def seed_points(ax, methods: Mapping[str, Mapping], shown: Sequence[str], x: float = 0.0, width: float = 0.11) -> list[str]:
+    """One study cell's methods at ``x``, side by side ``width`` apart: each training seed's success as a dot
+    (``methods[key]["per_seed"][i]["success_rate"]``) and the mean over seeds with its t interval over seeds as a bar
+    (``seed_mean``, ``seed_ci95``; a single seed has no interval). Methods of ``shown`` without an entry leave their
+    place empty; the keys drawn are returned."""
+    drawn = []
+    for i, key in enumerate(shown):
+        entry = methods.get(key)
+        if entry is None:
+            continue
+        at = x + (i - (len(shown) - 1) / 2) * width
+        rates = [r["success_rate"] for r in entry["per_seed"]]
+        mean = entry["seed_mean"]
+        lo, hi = entry["seed_ci95"] or (mean, mean)
+        ax.plot(np.full(len(rates), at), rates, ".", color=method_colour(key), ms=4, alpha=0.6)
+        ax.errorbar(at, mean, yerr=[[mean - lo], [hi - mean]], fmt="o", color=method_colour(key), ms=5, capsize=2)
+        drawn.append(key)
+    return drawn
+
+
+def method_legend(ax, keys: Sequence[str], **kwargs) -> None:
+    """A legend of method markers (name and colour of each key), for pictures drawn with :func:`seed_points`."""
+    import matplotlib.pyplot as plt
+
+    handles = [plt.Line2D([], [], marker="o", ls="", color=method_colour(k), label=method_name(k)) for k in keys]
+    ax.legend(handles=handles, **kwargs)
 
 
 def learning_curves(axes, methods: Mapping[str, Mapping], names: Mapping[str, str] | None = None,
