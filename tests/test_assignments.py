@@ -36,6 +36,14 @@ def tiny_master(path, crash_after=False):
     return path
 
 
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny master built once for the tests that grade it (``otter assign`` takes seconds)."""
+    folder = tmp_path_factory.mktemp("tiny")
+    master = tiny_master(folder / "tiny.ipynb")
+    return master, assignments.build(master, folder / "out"), folder / "out"
+
+
 def test_the_two_way_check_finds_a_leaky_and_a_broken_question(tmp_path):
     master = tiny_master(tmp_path / "tiny.ipynb")
     assert assignments.questions(master) == {"q_good": 1.0, "q_leaky": 1.0, "q_broken": 1.0}
@@ -51,9 +59,8 @@ def test_the_two_way_check_finds_a_leaky_and_a_broken_question(tmp_path):
     assert "return 2 * x" not in text and "callable(double)" not in text and 'grader.check("q_good")' in text
 
 
-def test_grading_stops_after_its_timeout(tmp_path):
-    master = tiny_master(tmp_path / "tiny.ipynb")
-    built = assignments.build(master, tmp_path / "out")
+def test_grading_stops_after_its_timeout(tiny, tmp_path):
+    _, built, _ = tiny
     with pytest.raises(assignments.GradingError, match="longer than"):
         assignments.grade(built.solution, built.autograder, timeout_s=0.5)
     with pytest.raises(FileNotFoundError, match="make assignments"):
@@ -63,9 +70,9 @@ def test_grading_stops_after_its_timeout(tmp_path):
 def test_a_student_version_that_crashes_is_reported(tmp_path):
     master = tiny_master(tmp_path / "tiny.ipynb", crash_after=True)
     built = assignments.build(master, tmp_path / "out")
-    assert assignments.grade(built.solution, built.autograder, stop_on_error=True).total == 2.5
-    with pytest.raises(assignments.GradingError, match="TypeError"):
-        assignments.grade(built.student, built.autograder, stop_on_error=True)
+    solution, student = assignments.grade_many([built.solution, built.student], built.autograder, stop_on_error=True)
+    assert solution.total == 2.5
+    assert isinstance(student, assignments.GradingError) and "TypeError" in str(student)
 
 
 def test_a_notebook_without_questions_is_refused(tmp_path):
@@ -83,16 +90,22 @@ def test_every_master_is_a_lesson_with_questions():
     assert all(assignments.questions(p) for p in found)
 
 
-def test_a_grade_sheet_has_one_row_per_submission(tmp_path):
+def test_a_grade_sheet_has_one_row_per_submission(tiny, tmp_path):
     import csv
 
-    master = tiny_master(tmp_path / "tiny.ipynb")
-    built = assignments.build(master, tmp_path / "out")
+    master, built, out = tiny
     broken = tmp_path / "broken.ipynb"
     broken.write_text("not a notebook")
-    rows = assignments.grade_submissions(master, [built.solution, built.student, broken], tmp_path / "grades.csv", tmp_path / "out")
-    assert [r["total"] for r in rows] == [2.5, 0.5, 0.0]
+    hanging = tmp_path / "hanging.ipynb"  # a submission that never ends: stopped, and the next one still graded
+    nb = nbformat.read(built.student, 4)
+    nb.cells.insert(0, nbformat.v4.new_code_cell("import time\ntime.sleep(600)"))
+    nbformat.write(nb, hanging)
+    # two workers: the first grades the solution, the hanging one and the solution again, the second the rest
+    rows = assignments.grade_submissions(master, [built.solution, built.student, hanging, broken, built.solution],
+                                         tmp_path / "grades.csv", out, timeout_s=15, workers=2)
+    assert [r["total"] for r in rows] == [2.5, 0.5, 0.0, 0.0, 2.5]
     with open(tmp_path / "grades.csv") as handle:
         sheet = list(csv.DictReader(handle))
-    assert [r["submission"] for r in sheet] == ["tiny.ipynb", "tiny.ipynb", "broken.ipynb"]
-    assert sheet[2]["error"] and float(sheet[2]["possible"]) == 3.0 and sheet[0]["error"] == ""
+    assert [r["submission"] for r in sheet] == ["tiny.ipynb", "tiny.ipynb", "hanging.ipynb", "broken.ipynb", "tiny.ipynb"]
+    assert sheet[3]["error"] and float(sheet[3]["possible"]) == 3.0 and sheet[0]["error"] == ""
+    assert "longer than 15 s" in sheet[2]["error"]

@@ -1,7 +1,8 @@
 """Grades that tell a right answer from a plausible wrong one, and cannot be talked round.
 
-Submissions built from each lesson's student version, graded through the real autograder (``otter run``): the
-student version as handed out earns nothing and runs to its end, the solutions earn every point, the likeliest wrong
+Submissions built from each lesson's student version, graded through the real autograder (the function ``otter run``
+calls, several submissions to one process): the student version as handed out earns nothing and runs to its end, the
+solutions earn every point, the likeliest wrong
 answers of every question (``tests/wrong_answers.py``) earn at most a quarter of its points, and a submission that
 answers nothing but replaces the comparison functions earns nothing. The checks themselves are
 tested first, in this process.
@@ -17,6 +18,7 @@ import pytest
 import wrong_answers
 from labcore.course import answer_checks
 from labcore.course import assignments
+from labcore.course import otter_batch
 from labcore.course.lessons import LESSONS_DIR
 
 
@@ -88,19 +90,25 @@ def _student_cells(master, student) -> dict[str, int]:
     return out
 
 
-def _submission(student, cells: dict[str, int], answers: dict[str, str], path, prepend: str | None = None):
-    """A submission: the student version's first cells (Otter's, the setup, the imports), then each question's
-    answer cell as given (the stub where none is); the rest of the lesson is left out, since the hidden tests need
-    only the answers (the solutions earning every point in the same form shows it)."""
-    code = [c for c in student.cells[:min(cells.values())] if c.cell_type == "code"]
-    setup = next(i for i, c in enumerate(code) if "check_environment(" in c.source)
-    keep = code[:setup + 2]  # Otter's first cell, the lesson's setup cell and its imports cell: no rollouts, no training
-    nb = nbformat.v4.new_notebook(metadata=student.metadata)
-    nb.cells = [nbformat.v4.new_code_cell(c.source) for c in keep]
+def _short_cells(student, cells: dict[str, int], answers: dict[str, str], prepend: str | None = None,
+                 setup: bool = False) -> list[str]:
+    """A short submission's code cells: the student version's first cells (Otter's, the imports, and the setup with
+    ``setup``), then each question's answer cell as given (the stub where none is); the rest of the lesson is left
+    out, since the hidden tests need only the answers (the solutions earning every point in the same form shows it).
+    The setup cell (the pins, a test render) is left out unless asked for: the answers and their tests do not need it."""
+    code = [c.source for c in student.cells[:min(cells.values())] if c.cell_type == "code"]
+    at = next(i for i, c in enumerate(code) if "check_environment(" in c)
+    keep = code[:at + 2]  # Otter's first cell, the lesson's setup cell and its imports cell: no rollouts, no training
+    if not setup:
+        keep = keep[:at] + keep[at + 1:]
     if prepend is not None:
-        nb.cells.insert(1, nbformat.v4.new_code_cell(prepend.strip()))
-    for question in sorted(cells):
-        nb.cells.append(nbformat.v4.new_code_cell(answers.get(question, student.cells[cells[question]].source).strip()))
+        keep.insert(1, prepend.strip())
+    return keep + [answers.get(q, student.cells[cells[q]].source).strip() for q in sorted(cells)]
+
+
+def _submission(student, sources: list[str], path):
+    nb = nbformat.v4.new_notebook(metadata=student.metadata)
+    nb.cells = [nbformat.v4.new_code_cell(source) for source in sources]
     path.parent.mkdir(parents=True, exist_ok=True)
     nbformat.write(nb, path)
     return path
@@ -169,7 +177,9 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
     every question, and the student version runs to its end as the lesson does (whole for ``RUN_WHOLE``, from its
     cells for the others); its solutions in a short submission earn every point (so the hidden tests pass on them
     and the short form is fair); each round of wrong answers earns at most a quarter of each question's points; the
-    tampering submission earns nothing.
+    tampering submission earns nothing. The short submissions go through one Otter process; the rounds of wrong
+    answers are scored in one kernel by Otter's checker (:func:`~labcore.course.otter_batch.score_answer_sets`),
+    which is shown to give ``otter run``'s scores on the solutions and the stubs.
 
     The full solution notebook is not graded here: nbval runs the lesson, and the short submission shows its answers
     pass every test (``python -m labcore assignments check`` grades full solutions and student versions as well)."""
@@ -183,22 +193,36 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
     cells = _student_cells(master, student)
     assert student_version_problems(nbformat.read(LESSONS_DIR / notebook.name, 4), student, cells) == []
     rounds = wrong_answers.rounds(wrong)
-    submissions = [_submission(student, cells, solutions, tmp_path / "right" / notebook.name),
-                   _submission(student, cells, {}, tmp_path / "stubs" / notebook.name)]
-    for i, round_ in enumerate(rounds):
-        answers = {q: code for q, (_, code) in round_.items()}
-        submissions.append(_submission(student, cells, answers, tmp_path / f"wrong{i}" / notebook.name))
-    submissions.append(_submission(student, cells, {}, tmp_path / "tampered" / notebook.name, prepend=wrong_answers.TAMPERING))
+    right_cells, stub_cells = _short_cells(student, cells, solutions), _short_cells(student, cells, {})
+    # as a student would tamper: at the top of the whole notebook, setup cell included
+    tamper_cells = _short_cells(student, cells, {}, prepend=wrong_answers.TAMPERING, setup=True)
+    submissions = [_submission(student, right_cells, tmp_path / "right" / notebook.name),
+                   _submission(student, tamper_cells, tmp_path / "tampered" / notebook.name)]
+    if lesson not in RUN_WHOLE:  # the whole student version is the stubs' submission there
+        submissions.append(_submission(student, stub_cells, tmp_path / "stubs" / notebook.name))
+    # the answer sets share one kernel: the first cell is Otter's (its grader), the second the imports
+    preamble, n_answers = right_cells[1:-len(cells)], len(cells)
+    answer_sets = [right_cells[-n_answers:], stub_cells[-n_answers:]]
+    answer_sets += [_short_cells(student, cells, {q: code for q, (_, code) in round_.items()})[-n_answers:] for round_ in rounds]
     with ThreadPoolExecutor(2) as pool:
-        # the whole student version is the longest run: it starts first, the short ones share the other core meanwhile
+        # the whole student version (the longest run) and the short submissions in one Otter process each, side by side
         whole = (pool.submit(assignments.grade, built.student, built.autograder, assignments.DEFAULT_TIMEOUT_S, True)
                  if lesson in RUN_WHOLE else None)
-        right, stubs, *graded, tampered = pool.map(lambda p: assignments.grade(p, built.autograder), submissions)
-    for report in (stubs,) + ((whole.result(),) if whole is not None else ()):
-        assert report.max_scores == points, f"graded {report.max_scores}, declared {points}"
-        assert report.total == 0.0, f"a test passes without an answer: {report.scores}"
+        short = pool.submit(assignments.grade_many, submissions, built.autograder)
+        scored = otter_batch.score_answer_sets(built.autograder, preamble, answer_sets)
+        reports = short.result()
+    failed = [str(r) for r in reports if isinstance(r, assignments.GradingError)]
+    assert not failed, failed
+    right, tampered, *stubs = reports
+    stubs = stubs[0] if stubs else whole.result()
+    assert stubs.max_scores == points, f"graded {stubs.max_scores}, declared {points}"
+    assert stubs.total == 0.0, f"a test passes without an answer: {stubs.scores}"
     assert right.scores == points, f"the solutions in a short submission: {right.scores} of {points}\n{right.log[-2000:]}"
-    too_many = [f"{q} ({name}): {report.scores[q]} of {points[q]}" for round_, report in zip(rounds, graded)
-                for q, (name, _) in round_.items() if report.scores[q] > points[q] / 4]
+    # Otter's checker in one kernel gives what otter run gives, on the solutions and on the stubs
+    for report, by_checker in ((right, scored[0]), (stubs, scored[1])):
+        assert {q: score for q, (score, _) in by_checker.items()} == report.scores
+        assert {q: possible for q, (_, possible) in by_checker.items()} == report.max_scores
+    too_many = [f"{q} ({name}): {by_checker[q][0]} of {points[q]}" for round_, by_checker in zip(rounds, scored[2:])
+                for q, (name, _) in round_.items() if by_checker[q][0] > points[q] / 4]
     assert not too_many, too_many
     assert tampered.total == 0.0 and tampered.possible == sum(points.values()), tampered.scores

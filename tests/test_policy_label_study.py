@@ -1,6 +1,7 @@
 """The PPL study's protocol (notebook 04): bounded behaviour densities, state restore, regret labels,
 CPL+BC as released, P-IQL's pieces, the segment trainer and resumable cell files."""
 
+import dataclasses
 import json
 import math
 
@@ -283,21 +284,21 @@ def test_study_cells_are_resumable_and_damaged_files_recomputed(tmp_path, monkey
         monkeypatch.setattr(study, name, lambda c, ctx, real=real: (ran.append((c["task"], c["dataset"], c["method"], c["seed"])), real(c, ctx))[1])
     real_data = study.data_cell
     monkeypatch.setattr(study, "data_cell", lambda c, ctx: (datasets.append(c["dataset"]), real_data(c, ctx))[1])
-    scale = study.SCALES["smoke"]
+    scale = dataclasses.replace(study.SCALES["smoke"], methods=("bc", "cpl"))  # BC and one method: the cells of a dataset
     planned = study.planned_cells(scale)
     store = tmp_path / "store"
     first = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
-    assert first["cells_done"] == len(planned) == len(ran) == 8 and first["missing_cells"] == []
+    assert first["cells_done"] == len(planned) == len(ran) == 4 and first["missing_cells"] == []
     assert sorted(datasets) == ["heterogeneous", "homogeneous"], "each dataset is made once for all of its cells"
     again = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
-    assert len(ran) == 8 and len(datasets) == 2 and again == first  # nothing recomputed, the same merge
+    assert len(ran) == 4 and len(datasets) == 2 and again == first  # nothing recomputed, the same merge
     damaged = study.cell_path("smoke", "bin-picking-v3", "homogeneous", "cpl", 0, tmp_path)
     original = json.loads(damaged.read_text())
     damaged.write_text(damaged.read_text()[:40])
     merged = study.merge_cells("smoke", scale, cell_dir=tmp_path)
     assert merged["missing_cells"] == ["bin-picking-v3/homogeneous/cpl/seed0"]
     repaired = study.run_study("smoke", workers=1, progress=False, cell_dir=tmp_path, scale=scale, storage=store)
-    assert ran[-1] == ("bin-picking-v3", "homogeneous", "cpl", 0) and len(ran) == 9 and repaired["missing_cells"] == []
+    assert ran[-1] == ("bin-picking-v3", "homogeneous", "cpl", 0) and len(ran) == 5 and repaired["missing_cells"] == []
     assert len(datasets) == 2, "the dataset and the BC checkpoint are read back from storage, not remade"
     def untimed(record):
         return {k: v for k, v in record.items() if k not in ("timings_s", "sweep")}

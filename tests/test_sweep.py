@@ -306,29 +306,42 @@ def test_on_ray_too_cells_computed_from_an_input_that_came_out_different_run_aga
     assert records["total"]["total"] == records["total/1"]["total"]
 
 
-def test_the_metaworld_dpo_sweep_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
-    """The whole Meta-World DPO pipeline (BC, rollouts, DPO, both DPOPs, RLHF, evaluation) number for number, in this
-    process with all its threads and on a two-node cluster with one CPU a task."""
+@pytest.fixture(scope="module")
+def dpo_cells_here(tmp_path_factory):
+    """The Meta-World DPO pipeline (BC, rollouts, DPO, both DPOPs, RLHF, evaluation) as smoke cells in bfloat16, run
+    once in this process for the two tests below: whatever the machine chose (the precision check examines a bfloat16
+    sweep), with torch's threads at 2 outside the cells (what an in-process run has on a 2-core machine: the cells
+    must not depend on it)."""
     import torch
 
     from labcore.studies import dpo_cells as dpo_sweep
 
-    env_id = "metaworld/bin-picking-v3"
-    cells = dpo_sweep.cells("metaworld-dpo", env_id, "smoke")
+    folder = tmp_path_factory.mktemp("dpo-here")
+    cells = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", precision="bfloat16")
     before = torch.get_num_threads()
     try:
-        torch.set_num_threads(2)  # what an in-process run has on a 2-core machine: the cells must not depend on it
-        assert run_sweep(cells, tmp_path / "here", tmp_path / "here-store", workers=1, progress=False).complete
+        torch.set_num_threads(2)
+        assert run_sweep(cells, folder / "run", workers=1, progress=False).complete
     finally:
         torch.set_num_threads(before)
-    assert run_sweep(cells, tmp_path / "there", tmp_path / "there-store", ray_address=ray_cluster.address, progress=False).complete
+    merged = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, folder / "run").records(), "bfloat16")
+    return cells, folder / "run", merged
 
-    def untimed(record):
-        return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
-    here = dpo_sweep.merge("metaworld-dpo", env_id, "smoke", 0, Sweep(cells, tmp_path / "here").records())
-    there = dpo_sweep.merge("metaworld-dpo", env_id, "smoke", 0, Sweep(cells, tmp_path / "there").records())
-    assert untimed(here) == untimed(there)
-    assert here["scale"]["precision"] in ("float32", "bfloat16")
+
+def _untimed(record):
+    return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
+
+
+def test_the_metaworld_dpo_sweep_on_ray_equals_the_in_process_run(ray_cluster, dpo_cells_here, tmp_path):
+    """The whole Meta-World DPO pipeline number for number, in this process with all its threads and on a two-node
+    cluster with one CPU a task."""
+    from labcore.studies import dpo_cells as dpo_sweep
+
+    cells, _, here = dpo_cells_here
+    assert run_sweep(cells, tmp_path / "there", tmp_path / "there-store", ray_address=ray_cluster.address, progress=False).complete
+    there = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, tmp_path / "there").records(), "bfloat16")
+    assert _untimed(here) == _untimed(there)
+    assert here["scale"]["precision"] == "bfloat16"
 
 
 def test_the_ppl_study_on_ray_equals_the_in_process_run(ray_cluster, tmp_path):
@@ -454,35 +467,28 @@ def test_episodes_saved_as_arrays_come_back_exactly(tmp_path):
         assert (a.policy_id, a.job, a.episode_id) == (b.policy_id, b.job, b.episode_id)
 
 
-def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(tmp_path):
-    from labcore.studies import dpo_cells as dpo_sweep
+def test_the_dpo_pipeline_as_cells_gives_the_pipelines_record(dpo_cells_here):
     from labcore.studies.dpo_pipeline import reproduce_metaworld_dpo
 
     from labcore.sweep.runner import CELL_THREADS, cell_threads
 
-    # in bfloat16 whatever the machine chose: the precision check below examines a bfloat16 sweep
     with cell_threads(CELL_THREADS):  # the threads a cell runs with
         whole = json.loads(json.dumps(reproduce_metaworld_dpo("bin-picking-v3", "smoke", workers=1, progress=False, precision="bfloat16")))
-    cells = dpo_sweep.cells("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", precision="bfloat16")
-    assert run_sweep(cells, tmp_path / "run", workers=1, progress=False).complete
-    merged = dpo_sweep.merge("metaworld-dpo", "metaworld/bin-picking-v3", "smoke", 0, Sweep(cells, tmp_path / "run").records(), "bfloat16")
+    _, run, merged = dpo_cells_here
     assert merged["scale"]["precision"] == whole["scale"]["precision"] == "bfloat16"
-
-    def untimed(record):
-        return {k: v for k, v in record.items() if k not in ("timings_s", "total_s")}
-    assert untimed(merged) == untimed(whole), "the same numbers, cell by cell or in one pipeline"
+    assert _untimed(merged) == _untimed(whole), "the same numbers, cell by cell or in one pipeline"
     assert set(merged["timings_s"]) == set(whole["timings_s"])
     # the precision check retrains DPO and both DPOPs in float32 from this sweep's own reference and pairs
     from labcore.benchmarks.precision_check import compare
 
-    check = compare("bin-picking-v3", str(tmp_path / "run"), profile="smoke", progress=False)
+    check = compare("bin-picking-v3", str(run), profile="smoke", progress=False)
     assert set(check["methods"]) == {"dpo", "dpop_outside", "dpop_inside"}
     for name, row in check["methods"].items():
         assert row["bfloat16"]["success_rate"] == merged["methods"][name]["success_rate"]
         assert row["difference"] == row["bfloat16"]["success_rate"] - row["float32"]["success_rate"]
         assert row["difference_ci95"][0] <= row["difference"] <= row["difference_ci95"][1]
         assert row["float32"]["episodes"] == row["bfloat16"]["episodes"] == 5
-    assert (tmp_path / "run" / "artefacts").is_dir() and len(list((tmp_path / "run" / "artefacts").glob("*/dpo.pt"))) == 1
+    assert (run / "artefacts").is_dir() and len(list((run / "artefacts").glob("*/dpo.pt"))) == 1
 
 
 def test_the_sweep_command_looks_every_study_up_in_one_registry(tmp_path):

@@ -9,9 +9,10 @@ generated from them without that machinery (:mod:`labcore.course.lessons`). From
 - :func:`build` runs ``otter assign`` and writes ``assignments/<notebook>/student/``
   (solutions and hidden tests removed, ``grader.check("q1")`` cells added) and
   ``assignments/<notebook>/autograder/`` (the solution copy and the autograder zip);
-- :func:`grade` runs ``otter run`` on a submission against that zip and returns the
-  score per question, read from ``results.json`` (``otter run`` exits 0 even at zero
-  marks, so its exit status says nothing about the grade);
+- :func:`grade` and :func:`grade_many` grade submissions against that zip with the function
+  ``otter run`` calls (several in one process, :mod:`labcore.course.otter_batch`) and return the
+  score per question, read from Otter's ``results.json`` (a run succeeds even at zero marks, so
+  success says nothing about the grade);
 - :func:`two_way_check` grades the solution (every question at full marks, hidden
   tests included) and the student version as handed out (every question at zero,
   the notebook still running to its end): a question whose tests pass on the stub,
@@ -150,7 +151,7 @@ class GradeReport:
 
 
 def grade(submission: Path, autograder: Path, timeout_s: float = DEFAULT_TIMEOUT_S, stop_on_error: bool = False) -> GradeReport:
-    """Grade one notebook with ``otter run`` (offline, no Docker); scores from its ``results.json``.
+    """Grade one notebook with Otter (``otter run``'s own function, offline, no Docker); scores from its ``results.json``.
 
     ``stop_on_error=True`` (otter's ``--debug``) makes a cell that raises fail the
     run, which is how the two-way check proves a student notebook runs to its end.
@@ -158,23 +159,80 @@ def grade(submission: Path, autograder: Path, timeout_s: float = DEFAULT_TIMEOUT
     folder (``LAB_RUNS_DIR``), so gradings side by side never share or overwrite files.
     """
     submission, autograder = Path(submission).resolve(), Path(autograder).resolve()
-    for path, what in ((submission, "submission"), (autograder, "autograder zip")):
-        if not path.exists():
-            raise FileNotFoundError(f"the {what} {path} does not exist; build it with `make assignments`.")
-    with tempfile.TemporaryDirectory(prefix="otter_run_") as tmp:
-        (Path(tmp) / "out").mkdir()
-        command = _otter() + ["run", "--no-logo", "-a", str(autograder), "-o", str(Path(tmp) / "out"), str(submission)]
-        if stop_on_error:
-            command.insert(-1, "--debug")
-        runs = Path(tmp) / "runs"
-        result = _run(command, submission.parent, timeout_s, f"grading {submission.name}", {"LAB_RUNS_DIR": str(runs)})
-        results = Path(tmp) / "out" / "results.json"
-        if result.returncode != 0 or not results.exists():
-            raise GradingError(f"otter run failed on {submission.name} (exit {result.returncode}):\n{result.stdout[-4000:]}")
+    if not submission.exists():
+        raise FileNotFoundError(f"the submission {submission} does not exist; build it with `make assignments`.")
+    result = grade_many([submission], autograder, timeout_s, stop_on_error)[0]
+    if isinstance(result, GradingError):
+        raise result
+    return result
+
+
+def _report(name: str, out: Path, process_log: str) -> GradeReport | GradingError:
+    log = (out / "log.txt").read_text(errors="replace")[-4000:] if (out / "log.txt").exists() else ""
+    results = out / "results.json"
+    if (out / "error.txt").exists() or not results.exists():
+        why = (out / "error.txt").read_text(errors="replace")[-3000:] if (out / "error.txt").exists() else process_log[-3000:]
+        return GradingError(f"otter run failed on {name}:\n{log[-1000:]}\n{why}")
+    try:
         tests = json.loads(results.read_text())["tests"]
+    except (ValueError, KeyError) as error:
+        return GradingError(f"otter run wrote an unreadable results.json for {name} ({error}).")
     graded = [t for t in tests if t.get("max_score") is not None]
-    return GradeReport({t["name"]: float(t["score"]) for t in graded}, {t["name"]: float(t["max_score"]) for t in graded},
-                       result.stdout[-4000:])
+    return GradeReport({t["name"]: float(t["score"]) for t in graded}, {t["name"]: float(t["max_score"]) for t in graded}, log)
+
+
+def grade_many(submissions: list[Path], autograder: Path, timeout_s: float = DEFAULT_TIMEOUT_S,
+               stop_on_error: bool = False) -> list[GradeReport | GradingError]:
+    """Grade submissions one after another in one process that imports Otter once (:mod:`labcore.course.otter_batch`).
+
+    Returns, in the order given, each submission's :class:`GradeReport` or the :class:`GradingError` that says why it
+    could not be graded (missing, unreadable, a failing cell under ``stop_on_error``, or longer than ``timeout_s``).
+    A submission still running after ``timeout_s`` is stopped with its kernel (the process runs in its own session)
+    and the rest are graded in a fresh process.
+    """
+    import time
+
+    autograder = Path(autograder).resolve()
+    if not autograder.exists():
+        raise FileNotFoundError(f"the autograder zip {autograder} does not exist; build it with `make assignments`.")
+    _otter()
+    submissions = [Path(s).resolve() for s in submissions]
+    results: list[GradeReport | GradingError | None] = [
+        None if s.exists() else GradingError(f"the submission {s} does not exist.") for s in submissions]
+    with tempfile.TemporaryDirectory(prefix="otter_batch_") as tmp:
+        for attempt in range(len(submissions) + 1):
+            pending = [i for i, r in enumerate(results) if r is None]
+            if not pending:
+                break
+            out = Path(tmp) / f"batch{attempt}"
+            command = [sys.executable, "-m", "labcore.course.otter_batch", str(autograder), str(out)]
+            command += ["--debug"] if stop_on_error else []
+            command += [str(submissions[i]) for i in pending]
+            with open(Path(tmp) / f"batch{attempt}.log", "w+") as process_out:
+                # a new session, so that a timeout also stops the kernel Otter starts (a grandchild)
+                process = subprocess.Popen(command, stdout=process_out, stderr=subprocess.STDOUT, text=True,
+                                           start_new_session=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+                stopped = None
+                while process.poll() is None:
+                    time.sleep(0.2)
+                    started = [j for j in range(len(pending)) if (out / str(j) / "started").exists()]
+                    if started and time.time() - (out / str(started[-1]) / "started").stat().st_mtime > timeout_s:
+                        stopped = started[-1]
+                        os.killpg(process.pid, signal.SIGKILL)
+                        process.wait()
+                process_out.seek(0)
+                process_log = process_out.read()
+            reached = [j for j in range(len(pending)) if (out / str(j) / "started").exists()]
+            for j, i in enumerate(pending):
+                name, folder = submissions[i].name, out / str(j)
+                if j == stopped:
+                    results[i] = GradingError(f"grading {name} took longer than {timeout_s:.0f} s and was stopped.")
+                elif (folder / "results.json").exists() or (folder / "error.txt").exists():
+                    results[i] = _report(name, folder, process_log)
+                elif j in reached or not reached:  # the process died on it, or before grading anything
+                    results[i] = GradingError(f"otter run failed on {name} (exit {process.returncode}):\n{process_log[-3000:]}")
+                # otherwise not reached before a timeout stopped an earlier one: the next process grades it
+    return results
 
 
 @dataclass
@@ -246,7 +304,7 @@ def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, ou
     Columns: ``submission``, one per question (points earned), ``total``, ``possible``,
     ``error`` (why a submission could not be graded; it then scores 0). Written to a
     temporary file and renamed, so a grade sheet is never half-written. ``workers`` gradings run
-    side by side (default: one per CPU core; each is a subprocess that mostly keeps one core busy).
+    side by side (default: one per CPU core; each batch is one Otter process that mostly keeps one core busy).
     """
     import csv
 
@@ -258,22 +316,27 @@ def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, ou
         raise FileNotFoundError(f"no autograder for {notebook.name} under {out_root}; run `make assignments` first.")
     declared = questions(notebook)
 
-    def row_of(submission) -> dict:
+    def row_of(submission, result) -> dict:
         row = {"submission": Path(submission).name}
-        try:
-            report = grade(submission, zips[-1], timeout_s)
-            row.update({q: report.scores.get(q, 0.0) for q in declared}, total=report.total, possible=report.possible, error="")
-        except (GradingError, FileNotFoundError) as error:
-            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        if isinstance(result, GradeReport):
+            row.update({q: result.scores.get(q, 0.0) for q in declared}, total=result.total, possible=result.possible, error="")
+        else:
+            lines = [line.strip() for line in str(result).splitlines() if line.strip()]
             reason = lines[0] + (f" ... {lines[-1]}" if len(lines) > 1 else "")
             row.update({q: 0.0 for q in declared}, total=0.0, possible=sum(declared.values()), error=reason)
         return row
 
-    rows = []
-    with ThreadPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1)) as pool:
-        for row in pool.map(row_of, submissions):  # in the order given, whichever finishes first
-            print(f"{row['submission']}: {row['total']:g} / {row['possible']:g}" + (f"  ({row['error']})" if row["error"] else ""), flush=True)
-            rows.append(row)
+    submissions = list(submissions)
+    workers = max(1, min(len(submissions), workers or os.cpu_count() or 1))
+    batches = [submissions[k::workers] for k in range(workers)]  # one Otter process per batch, side by side
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        graded = list(pool.map(lambda batch: grade_many(batch, zips[-1], timeout_s), batches))
+    results = [None] * len(submissions)
+    for k, batch_results in enumerate(graded):
+        results[k::workers] = batch_results
+    rows = [row_of(s, r) for s, r in zip(submissions, results)]
+    for row in rows:
+        print(f"{row['submission']}: {row['total']:g} / {row['possible']:g}" + (f"  ({row['error']})" if row["error"] else ""), flush=True)
     with atomic_path(out_csv) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=["submission", *declared, "total", "possible", "error"])
