@@ -16,9 +16,7 @@ install: $(STAMP)
 $(STAMP): environment.txt pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"the lab needs Python 3.11, found {sys.version.split()[0]}; run make PYTHON=/path/to/python3.11"'
 	$(PYTHON) -m venv $(VENV)
-	@# --no-compile: pip would byte-compile every installed module (about 50 s of a 2-minute install on 2 cores);
-	@# Python compiles the ones a program imports, once, on first import
-	$(BIN)/python -m pip install --disable-pip-version-check -q --no-compile -r environment.txt
+	$(BIN)/python -m pip install --disable-pip-version-check -q -r environment.txt
 	$(BIN)/python -m pip install --disable-pip-version-check -q --no-deps -e .
 	@# Rerun's documented opt-out of its usage statistics (the viewers send them; `rerun analytics details` says what)
 	$(BIN)/rerun analytics disable >/dev/null || echo "could not switch Rerun's usage statistics off: run '$(BIN)/rerun analytics disable'"

@@ -120,15 +120,8 @@ def test_reproduce_smoke(tmp_path):
         assert {"success_rate", "ci95", "episodes", "mean_return"} <= set(entry)
         if name.startswith("dpo"):
             assert len(entry["logp_chosen_per_epoch"]) == result["scale"]["epochs"] + 1
-    # the same seed in the same process gives the same numbers (checkpoints are rewritten to the same paths)
-    assert main(["reproduce", "metaworld-dpo", "--task", "bin-picking-v3", "--profile", "smoke", "--out", str(tmp_path / "again.json")]) == 0
-    again = json.loads((tmp_path / "again.json").read_text())
-    for record in (result, again):
-        for entry in record["methods"].values():
-            entry.pop("train_s", None)
-            entry.pop("timings_s", None)
-        record.pop("total_s"), record.pop("command"), record.pop("timings_s", None)
-    assert again == result
+    # the same seed giving the same numbers: tests/test_sweep.py runs this pipeline twice more (whole and as cells, in
+    # this process and on Ray) and compares them number for number
 
 
 def test_windows_are_derived_and_must_be_contiguous():
