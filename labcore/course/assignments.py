@@ -182,13 +182,14 @@ def _report(name: str, out: Path, process_log: str) -> GradeReport | GradingErro
 
 
 def grade_many(submissions: list[Path], autograder: Path, timeout_s: float = DEFAULT_TIMEOUT_S,
-               stop_on_error: bool = False) -> list[GradeReport | GradingError]:
+               stop_on_error: bool = False, on_done=None) -> list[GradeReport | GradingError]:
     """Grade submissions one after another in one process that imports Otter once (:mod:`labcore.course.otter_batch`).
 
     Returns, in the order given, each submission's :class:`GradeReport` or the :class:`GradingError` that says why it
     could not be graded (missing, unreadable, a failing cell under ``stop_on_error``, or longer than ``timeout_s``).
     A submission still running after ``timeout_s`` is stopped with its kernel (the process runs in its own session)
-    and the rest are graded in a fresh process.
+    and the rest are graded in a fresh process. ``on_done()`` is called once per submission as it is finished (a
+    progress bar's ``update``).
     """
     import time
 
@@ -199,6 +200,8 @@ def grade_many(submissions: list[Path], autograder: Path, timeout_s: float = DEF
     submissions = [Path(s).resolve() for s in submissions]
     results: list[GradeReport | GradingError | None] = [
         None if s.exists() else GradingError(f"the submission {s} does not exist.") for s in submissions]
+    for _ in range(sum(r is not None for r in results) if on_done is not None else 0):
+        on_done()
     with tempfile.TemporaryDirectory(prefix="otter_batch_") as tmp:
         for attempt in range(len(submissions) + 1):
             pending = [i for i, r in enumerate(results) if r is None]
@@ -212,10 +215,14 @@ def grade_many(submissions: list[Path], autograder: Path, timeout_s: float = DEF
                 # a new session, so that a timeout also stops the kernel Otter starts (a grandchild)
                 process = subprocess.Popen(command, stdout=process_out, stderr=subprocess.STDOUT, text=True,
                                            start_new_session=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
-                stopped = None
+                stopped, finished = None, 0
                 while process.poll() is None:
                     time.sleep(0.2)
                     started = [j for j in range(len(pending)) if (out / str(j) / "started").exists()]
+                    if on_done is not None:  # a submission is finished when the next one starts
+                        for _ in range(finished, max(0, len(started) - 1)):
+                            on_done()
+                        finished = max(finished, len(started) - 1)
                     if started and time.time() - (out / str(started[-1]) / "started").stat().st_mtime > timeout_s:
                         stopped = started[-1]
                         os.killpg(process.pid, signal.SIGKILL)
@@ -232,6 +239,9 @@ def grade_many(submissions: list[Path], autograder: Path, timeout_s: float = DEF
                 elif j in reached or not reached:  # the process died on it, or before grading anything
                     results[i] = GradingError(f"otter run failed on {name} (exit {process.returncode}):\n{process_log[-3000:]}")
                 # otherwise not reached before a timeout stopped an earlier one: the next process grades it
+            if on_done is not None:
+                for _ in range(finished, sum(results[i] is not None for i in pending)):
+                    on_done()
     return results
 
 
@@ -326,11 +336,20 @@ def grade_submissions(notebook: Path, submissions: list[Path], out_csv: Path, ou
             row.update({q: 0.0 for q in declared}, total=0.0, possible=sum(declared.values()), error=reason)
         return row
 
+    import threading
+
+    from labcore.core.progress import tqdm
+
     submissions = list(submissions)
     workers = max(1, min(len(submissions), workers or os.cpu_count() or 1))
     batches = [submissions[k::workers] for k in range(workers)]  # one Otter process per batch, side by side
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        graded = list(pool.map(lambda batch: grade_many(batch, zips[-1], timeout_s), batches))
+    lock = threading.Lock()
+    with tqdm(total=len(submissions), desc=f"grading {notebook.name}", unit="submission") as bar:
+        def done():
+            with lock:
+                bar.update(1)
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            graded = list(pool.map(lambda batch: grade_many(batch, zips[-1], timeout_s, on_done=done), batches))
     results = [None] * len(submissions)
     for k, batch_results in enumerate(graded):
         results[k::workers] = batch_results
