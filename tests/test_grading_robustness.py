@@ -2,10 +2,9 @@
 
 Submissions built from each lesson's student version, graded through the real autograder (the function ``otter run``
 calls, several submissions to one process): the student version as handed out earns nothing and runs to its end, the
-solutions earn every point, the likeliest wrong
-answers of every question (``tests/wrong_answers.py``) earn at most a quarter of its points, and a submission that
-answers nothing but replaces the comparison functions earns nothing. The checks themselves are
-tested first, in this process.
+solutions earn every point, the likeliest wrong answers of every question (``tests/wrong_answers.py``, scored by
+Otter's checker in one kernel) earn at most a quarter of its points, and a submission that answers nothing but
+replaces the comparison functions earns nothing. The checks themselves are tested first, in this process.
 """
 
 import re
