@@ -176,9 +176,10 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
     every question, and the student version runs to its end as the lesson does (whole for ``RUN_WHOLE``, from its
     cells for the others); its solutions in a short submission earn every point (so the hidden tests pass on them
     and the short form is fair); each round of wrong answers earns at most a quarter of each question's points; the
-    tampering submission earns nothing. The short submissions go through one Otter process; the rounds of wrong
-    answers are scored in one kernel by Otter's checker (:func:`~labcore.course.otter_batch.score_answer_sets`),
-    which is shown to give ``otter run``'s scores on the solutions and the stubs.
+    tampering submission earns nothing. The solutions and the tampering submission go through one Otter process; the
+    stubs and the rounds of wrong answers are scored in one kernel by Otter's checker
+    (:func:`~labcore.course.otter_batch.score_answer_sets`), which is shown to give ``otter run``'s scores on the
+    solutions of every lesson, and on the stubs too where ``otter run`` grades the whole student version.
 
     The full solution notebook is not graded here: nbval runs the lesson, and the short submission shows its answers
     pass every test (``python -m labcore assignments check`` grades full solutions and student versions as well)."""
@@ -197,8 +198,6 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
     tamper_cells = _short_cells(student, cells, {}, prepend=wrong_answers.TAMPERING, setup=True)
     submissions = [_submission(student, right_cells, tmp_path / "right" / notebook.name),
                    _submission(student, tamper_cells, tmp_path / "tampered" / notebook.name)]
-    if lesson not in RUN_WHOLE:  # the whole student version is the stubs' submission there
-        submissions.append(_submission(student, stub_cells, tmp_path / "stubs" / notebook.name))
     # the answer sets share one kernel: the first cell is Otter's (its grader), the second the imports
     preamble, n_answers = right_cells[1:-len(cells)], len(cells)
     answer_sets = [right_cells[-n_answers:], stub_cells[-n_answers:]]
@@ -212,13 +211,14 @@ def test_each_lesson_grades_right_wrong_stubbed_and_tampered_answers_through_the
         reports = short.result()
     failed = [str(r) for r in reports if isinstance(r, assignments.GradingError)]
     assert not failed, failed
-    right, tampered, *stubs = reports
-    stubs = stubs[0] if stubs else whole.result()
-    assert stubs.max_scores == points, f"graded {stubs.max_scores}, declared {points}"
-    assert stubs.total == 0.0, f"a test passes without an answer: {stubs.scores}"
+    right, tampered = reports
+    stubs = {q: score for q, (score, _) in scored[1].items()}
+    assert {q: possible for q, (_, possible) in scored[1].items()} == points, f"graded {scored[1]}, declared {points}"
+    assert sum(stubs.values()) == 0.0, f"a test passes without an answer: {stubs}"
     assert right.scores == points, f"the solutions in a short submission: {right.scores} of {points}\n{right.log[-2000:]}"
-    # Otter's checker in one kernel gives what otter run gives, on the solutions and on the stubs
-    for report, by_checker in ((right, scored[0]), (stubs, scored[1])):
+    # Otter's checker in one kernel gives what otter run gives: on the solutions, and on the stubs where otter run
+    # graded the whole student version
+    for report, by_checker in ((right, scored[0]),) + (((whole.result(), scored[1]),) if whole is not None else ()):
         assert {q: score for q, (score, _) in by_checker.items()} == report.scores
         assert {q: possible for q, (_, possible) in by_checker.items()} == report.max_scores
     too_many = [f"{q} ({name}): {by_checker[q][0]} of {points[q]}" for round_, by_checker in zip(rounds, scored[2:])

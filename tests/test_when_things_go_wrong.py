@@ -251,7 +251,10 @@ print(hashlib.sha256(b"".join(t.detach().numpy().tobytes() for t in policy.state
 
 
 def test_bc_gives_the_same_bits_in_this_process_and_in_a_fresh_one():
-    here = subprocess.run([sys.executable, "-c", _BC_IN_A_FRESH_PROCESS], cwd=REPO, capture_output=True, text=True, timeout=300)
+    # one process with torch's default threads (one per core), one with a single thread, and this one
+    default_threads = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    here = subprocess.run([sys.executable, "-c", _BC_IN_A_FRESH_PROCESS], cwd=REPO, capture_output=True, text=True, timeout=300,
+                          env=default_threads)
     again = subprocess.run([sys.executable, "-c", _BC_IN_A_FRESH_PROCESS], cwd=REPO, capture_output=True, text=True, timeout=300,
                            env=dict(os.environ, OMP_NUM_THREADS="1"))
     namespace: dict = {}

@@ -88,8 +88,8 @@ STUDY_SCALES = {
 
 
 LABEL_STUDY_SCALES = {
-    "smoke": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=4, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
-                                    eval_seeds=1, eval_goals=3, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=(),
+    "smoke": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=4, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=6, curve_goals=1,
+                                    eval_seeds=1, eval_goals=2, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=(),
                                     segment_length=LIFT_SEGMENT, stride=LIFT_STRIDE, max_episode_steps=LIFT_STEPS),
     "lab": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=100, segments_per_episode=6, bc_epochs=30, steps=500, eval_every=250,
                                   curve_goals=10, eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_offset_only", "ppl_deterministic"),

@@ -166,7 +166,7 @@ class StudyScale:
 
 SCALES = {
     "smoke": StudyScale(tasks=("bin-picking-v3",), episodes=8, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=3, curve_goals=2,
-                        eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=()),
+                        eval_seeds=1, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=(), eval_goals=10),
     # the lesson trains CPL, PPL and CPL on return labels live on both datasets (about a minute each on 2 cores); the
     # ablations come from committed files: benchmarks.ppl_settings at these sizes, the paper cells for all six tasks
     "lab": StudyScale(tasks=("bin-picking-v3",), episodes=150, segments_per_episode=6, bc_epochs=30, steps=1000, eval_every=250, curve_goals=20,
