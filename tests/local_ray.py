@@ -71,7 +71,7 @@ class LocalRayCluster:
                 os.kill(pid, signal.SIGTERM)
             except ProcessLookupError:
                 pass
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 3  # nothing in a test cluster needs a graceful exit; 15 s here cost the suite 15.8 s of teardown
         while time.monotonic() < deadline and any(_alive(p) for p in order):
             time.sleep(0.2)
         for pid in order:

@@ -113,7 +113,7 @@ ONLINE_SCALES = {
         tasks=("metaworld/reach-v3",), seeds=(0, 1),
         pebble=PebbleConfig(total_steps=1500, max_episode_steps=150, seed_steps=300, unsup_steps=300, interact_every=200,
                             max_feedback=100, queries_per_session=25, reward_epochs=20, reward_hidden=64, reset_updates=20, eval_every=750,
-                            eval_episodes=4, sac=SACConfig(hidden=(64, 64), batch_size=64)),
+                            eval_episodes=2, sac=SACConfig(hidden=(64, 64), batch_size=64)),
         online=OnlinePreferenceConfig(episodes_per_round=2, queries_per_round=25, updates_per_round=20, hidden=(64, 64))),
     "lab": OnlineScale(
         tasks=("metaworld/reach-v3",), seeds=(0, 1, 2),
