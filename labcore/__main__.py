@@ -123,12 +123,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         from labcore.studies import equal_feedback as online_study
 
         result = online_study.run_study(args.profile, workers=args.workers)
-    elif args.experiment == "ppl-metaworld":
-        from labcore.studies.return_label import run_ppl_study
-
-        result = run_ppl_study(args.profile, seed=args.seed, workers=args.workers, tasks=tuple(args.task) if args.task else None)
     else:  # argparse's choices make this unreachable from the command line
-        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, ppl-metaworld, online.")
+        raise ValueError(f"unknown experiment {args.experiment!r}; available: metaworld-dpo, robosuite-dpo, ppl-study, online.")
     result["command"] = recorded_command()
     write_json_atomic(args.out, result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
@@ -273,12 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="run one study in this process into one result file (the DPO pipelines with curves streamed "
                                          "to Rerun and final policies kept); `sweep` runs studies as resumable cells")
-    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "ppl-metaworld", "online"],
+    p.add_argument("experiment", choices=["metaworld-dpo", "robosuite-dpo", "ppl-study", "online"],
                    help="metaworld-dpo: DPO collapse and recovery (notebook 03); ppl-study: PPL vs CPL on regret labels, resumable by cell (notebook 04); "
-                        "ppl-metaworld: the earlier return-label study; robosuite-dpo: both on Robosuite Lift (notebook 05); "
+                        "robosuite-dpo: the DPO pipeline on Robosuite Lift (notebook 05; its PPL study is `sweep ppl-lift`); "
                         "online: PEBBLE vs online PPL / CPL, every run of the profile side by side on the cores (notebook 07)")
     p.add_argument("--task", nargs="+", default=None,
-                   help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-metaworld: default, the profile's tasks)")
+                   help="Meta-World task(s), e.g. bin-picking-v3 (metaworld-dpo: exactly one; ppl-study: default, the profile's tasks)")
     p.add_argument("--profile", default=None, help="smoke, lab or paper (default: $LAB_PROFILE)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)

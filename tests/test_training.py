@@ -235,30 +235,6 @@ def test_ppo_finetune_runs_on_a_real_environment():
     assert not torch.equal(policy.mean_net[0].weight, reference.mean_net[0].weight)
 
 
-def test_ppl_study_smoke(tmp_path):
-    from labcore.__main__ import main
-    from labcore.studies.return_label import DATASETS, STUDY_METHODS
-
-    out = tmp_path / "study.json"
-    assert main(["reproduce", "ppl-metaworld", "--profile", "smoke", "--out", str(out)]) == 0
-    result = json.loads(out.read_text())
-    cells = result["tasks"]["bin-picking-v3"]["datasets"]
-    assert set(cells) == set(DATASETS)
-    for cell in cells.values():
-        assert set(cell["methods"]) == set(STUDY_METHODS)
-        for entry in cell["methods"].values():
-            assert entry["episodes"] == 3 and 0 <= entry["success_rate"] <= 1
-            assert entry["ci95"][0] <= entry["success_rate"] <= entry["ci95"][1]
-    assert len(cells["heterogeneous"]["data_success_by_policy"]) == 2
-
-
-def test_ppl_study_names_a_missing_calibration():
-    from labcore.studies.return_label import run_ppl_study
-
-    with pytest.raises(FileNotFoundError, match="labcore calibrate"):
-        run_ppl_study("smoke", tasks=("plate-slide-v3",))
-
-
 def test_bfloat16_forward_matches_float32_and_trains(small_data):
     from labcore.learn.pair_training import bfloat16_mean
 

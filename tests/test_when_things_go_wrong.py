@@ -224,6 +224,14 @@ def test_a_damaged_calibration_file_names_itself(tmp_path, monkeypatch):
         study.behaviour_levels("bin-picking-v3")
 
 
+def test_a_missing_calibration_names_the_command_that_makes_it(tmp_path, monkeypatch):
+    import labcore.studies.policy_label as study
+
+    monkeypatch.setattr(study, "RESULTS_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"python -m labcore calibrate --family mixture --env metaworld/bin-picking-v3"):
+        study.behaviour_levels("bin-picking-v3")
+
+
 # --- retraining in one process gives the same numbers --------------------------------------------------------------
 
 def test_a_checkpoint_retrained_to_the_same_path_is_not_served_from_a_stale_cache(tmp_path):

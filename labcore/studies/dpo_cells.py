@@ -46,7 +46,7 @@ def _cell_scale(config: dict):
 
 
 def cells(experiment: str, env_id: str, profile: str, seed: int = 0, precision: str | None = None) -> list[Cell]:
-    """The grid of one environment and seed: reference, one cell per method (and on Lift the scripted and study cells).
+    """The grid of one environment and seed: reference, one cell per method (and on Lift the scripted controller's cell).
 
     ``precision`` (``float32`` or ``bfloat16``) replaces the arithmetic this machine chose for the profile
     (:mod:`labcore.core.precision`); it is part of every cell's configuration, so a grid planned in the other arithmetic is
@@ -63,7 +63,6 @@ def cells(experiment: str, env_id: str, profile: str, seed: int = 0, precision: 
                          artefacts=True) for name in (*PREFERENCE_METHODS, "rlhf")]
     if experiment == "robosuite-dpo":
         grid.append(Cell(f"{env_id}/scripted", "labcore.studies.dpo_cells:scripted_cell", base, file=f"{folder}/scripted.json"))
-        grid.append(Cell(f"{env_id}/study", "labcore.studies.dpo_cells:lift_study_cell", base, file=f"{folder}/study.json"))
     return grid
 
 
@@ -140,16 +139,6 @@ def scripted_cell(config: dict, context: CellContext) -> dict:
             "timings_s": {"scripted_evaluation": time.perf_counter() - clock}}
 
 
-def lift_study_cell(config: dict, context: CellContext) -> dict:
-    """The CPL/PPL study at Lift's sizes (:mod:`labcore.studies.lift`)."""
-    from labcore.studies.lift import STUDY_SCALES
-    from labcore.studies.return_label import run_ppl_study
-
-    study = run_ppl_study(config["profile"], config["seed"], context.workers, context.progress, scale=STUDY_SCALES[config["profile"]],
-                          experiment="ppl-robosuite")
-    return {"policy_label_study": study, "timings_s": {f"study/{k}": v for k, v in study["timings_s"].items()}}
-
-
 def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[str, dict], precision: str | None = None) -> dict:
     """The record :func:`labcore.studies.dpo_pipeline.reproduce_dpo` writes (plus Lift's extras), or a ``ValueError`` naming missing cells
     (``precision``: as for :func:`cells`)."""
@@ -164,7 +153,7 @@ def merge(experiment: str, env_id: str, profile: str, seed: int, records: dict[s
         record = records[key]
         if key != f"{env_id}/reference":
             methods.update(record.get("methods", {}))
-            for name in ("reward_model", "scripted_controller", "policy_label_study"):
+            for name in ("reward_model", "scripted_controller"):
                 if name in record:
                     extra[name] = record[name]
         for stage, seconds in record["timings_s"].items():

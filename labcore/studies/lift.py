@@ -7,13 +7,14 @@ so it could not show a collapse. Here the reference is competent: BC from
 demonstrations of the scripted controller (:class:`labcore.sim.policies.LiftScripted`,
 noise 0.1), then exactly the Meta-World pipeline of :mod:`labcore.studies.dpo_pipeline`
 (pairs by the course report's rule from the reference's rollouts; DPO, DPOP in both placements,
-RLHF with RWR and with PPO on the learned reward), and the earlier return-label
-study of :mod:`labcore.studies.return_label` (CPL, CPL+BC, PPL, PPL+BC, PPL-deterministic, DPO
-and BC on homogeneous and heterogeneous data; the noise levels for 50% and
-20% scripted success are in ``assets/results/noise_calibration_Lift.json``),
-which notebook 05 still reads. Notebook 04's study on Lift, with regret labels
-from exact state restores and the label-carrying KL, is :data:`LABEL_STUDY_SCALES`
+RLHF with RWR and with PPO on the learned reward). Notebook 04's study on Lift, with regret labels
+from exact state restores, labelled behaviour policies and the label-carrying KL, is :data:`LABEL_STUDY_SCALES`
 (``python -m labcore sweep ppl-lift``). No code is forked: this module only sets sizes.
+
+The earlier return-label study (``labcore.studies.return_label``: 64-step segments labelled by their true return, Gaussian
+noise scored at unclipped samples) was retired in issue 36; its Lift numbers stay in ``policy_label_study`` of
+``assets/results/robosuite-dpo_paper.json``, made by the code of the commit before the one that deleted that module
+(``git log --diff-filter=D -1 -- labcore/studies/return_label.py``).
 
 Episodes last 100 control steps (5 s at 20 Hz; the noise-free controller lifts
 the cube within about 40). Lift has one task, so evaluation "goals" are just
@@ -34,7 +35,6 @@ from labcore.sim.policies import LIFT_TASK, scripted_policy
 from labcore.sim.rollouts import PolicySpec, evaluate
 from labcore.studies import policy_label as label_study
 from labcore.studies.dpo_pipeline import ReproduceScale, reproduce_dpo
-from labcore.studies.return_label import STUDY_METHODS, StudyScale, run_ppl_study
 
 LIFT_ID = "robosuite/Lift"
 LIFT_STEPS = 100
@@ -76,17 +76,6 @@ reached only 37% (200 episodes) although 200 demonstrations gave 98%: see :class
 for why, and ``python -m labcore.benchmarks.lift_reference`` for the measurements. With the controller aiming below
 the centre, BC from 400 demonstrations succeeds in all 200 episodes (the committed paper-profile result)."""
 
-STUDY_SCALES = {
-    "smoke": StudyScale(tasks=(LIFT_ID,), episodes=8, pairs=40, bc_epochs=2, epochs=1, seeds=1, eval_seeds=1, eval_goals=3,
-                        max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
-    "lab": StudyScale(tasks=(LIFT_ID,), episodes=80, pairs=600, bc_epochs=100, epochs=10, seeds=1, eval_seeds=1, eval_goals=30,
-                      methods=STUDY_METHODS[:7], max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
-    "paper": StudyScale(tasks=(LIFT_ID,), episodes=200, pairs=1000, bc_epochs=100, epochs=10, seeds=3, eval_seeds=1, eval_goals=30,
-                        methods=STUDY_METHODS[:7], max_episode_steps=LIFT_STEPS, bc_log_std=LIFT_LOG_STD),
-}
-"""CPL/PPL study sizes on Lift (segments of 64 of the 100 steps; label-free BC start trained for 100 epochs)."""
-
-
 LABEL_STUDY_SCALES = {
     "smoke": label_study.StudyScale(tasks=(LIFT_TASK,), episodes=4, segments_per_episode=2, bc_epochs=2, steps=6, eval_every=6, curve_goals=1,
                                     eval_seeds=1, eval_goals=2, seeds=1, methods=("bc", "cpl", "ppl", "ppl_deterministic"), contrast_tasks=(),
@@ -109,9 +98,9 @@ LABEL_CELL_DIR = RESULTS_DIR / "ppl_lift"
 
 
 def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = None, progress: bool = True,
-                            rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None, with_study: bool = True) -> dict:
-    """The DPO pipeline on Lift, the scripted controller on the same evaluation episodes (``scripted_controller``: the
-    ceiling BC is measured against) and (``with_study``) the CPL/PPL study; one result record."""
+                            rrd_dir: str | Path | None = None, policy_dir: str | Path | None = None) -> dict:
+    """The DPO pipeline on Lift and the scripted controller on the same evaluation episodes (``scripted_controller``: the
+    ceiling BC is measured against); one result record."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}; got {profile!r}.")
     scale = DPO_SCALES[profile]
@@ -124,13 +113,6 @@ def reproduce_robosuite_dpo(profile: str, seed: int = 0, workers: int | None = N
     result["scripted_controller"] = {"policy_id": scripted_policy(LIFT_ID, 0.0).policy_id, **scripted.as_dict()}
     result["timings_s"]["scripted_evaluation"] = time.perf_counter() - clock
     result["total_s"] = float(sum(result["timings_s"].values()))
-    if with_study:
-        if progress:
-            print("[study] CPL and PPL on homogeneous and heterogeneous Lift data", flush=True)
-        study = run_ppl_study(profile, seed, workers, progress, scale=STUDY_SCALES[profile], experiment="ppl-robosuite")
-        result["policy_label_study"] = study
-        result["timings_s"] = dict(result["timings_s"], **{f"study/{k}": v for k, v in study["timings_s"].items()})
-        result["total_s"] = float(sum(result["timings_s"].values()))
     return result
 
 
