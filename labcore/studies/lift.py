@@ -11,10 +11,8 @@ RLHF with RWR and with PPO on the learned reward). Notebook 04's study on Lift, 
 from exact state restores, labelled behaviour policies and the label-carrying KL, is :data:`LABEL_STUDY_SCALES`
 (``python -m labcore sweep ppl-lift``). No code is forked: this module only sets sizes.
 
-The earlier return-label study (``labcore.studies.return_label``: 64-step segments labelled by their true return, Gaussian
-noise scored at unclipped samples) was retired in issue 36; its Lift numbers stay in ``policy_label_study`` of
-``assets/results/robosuite-dpo_paper.json``, made by the code of the commit before the one that deleted that module
-(``git log --diff-filter=D -1 -- labcore/studies/return_label.py``).
+The earlier return-label study was retired in issue 36; ``assets/results/README.md`` says which commit made its numbers
+(``policy_label_study`` in ``assets/results/robosuite-dpo_paper.json``).
 
 Episodes last 100 control steps (5 s at 20 Hz; the noise-free controller lifts
 the cube within about 40). Lift has one task, so evaluation "goals" are just
