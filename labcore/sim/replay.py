@@ -85,8 +85,13 @@ def streamed_rollout(recording, model, scene: str, series_prefix: str, env, poli
         if step == 0:  # after the episode's reset, which moves sites such as Meta-World's goal
             rs.log_model(recording, model, scene, visual_geom_groups(job.env.env_id))
         rs.log_pose(recording, model, scene, step, sim_time, xpos, xquat)
-        if first_time is None:  # the clock starts at the first state shown, so the reset's own time is not counted
-            started, first_time = time.monotonic(), sim_time
+        if first_time is None:
+            # the clock starts once the first state is shown: its push carries the whole model and takes longest, and
+            # counting it would show the next states early
+            first_time = sim_time
+            rs.push_live(recording)
+            started = time.monotonic()
+            return
         lag = pace * (sim_time - first_time) - (time.monotonic() - started)
         if lag > 0:  # wait before showing the state, so that state t appears at its simulated time
             time.sleep(lag)
