@@ -448,6 +448,11 @@ def test_claims_judge_on_seeds_and_say_when_they_cannot():
     assert table("label_acts")[("t", "heterogeneous")] is True and table("label_acts")[("t", "homogeneous")] is False
     assert table("dpo_below_bc")[("t", "heterogeneous")] is True and table("ppl_beats_cpl")[("t", "heterogeneous")] is True
     assert table("gap_grows")[("t", "both")] is True
+    # offset-only 0.5-0.6 against deterministic 0.3-0.35: by hand, differences 0.2, 0.25, 0.25
+    offset = study.claim_of(found, "offset_beats_deterministic", "t", "heterogeneous")
+    assert offset["holds"] is True and offset["mean"] == pytest.approx(0.7 / 3) and offset["seeds"] == 3
+    with pytest.raises(KeyError, match="offset_beats_deterministic"):
+        study.claim_of(found, "no_such_claim", "t", "heterogeneous")
     # all-or-nothing seeds: 100 / 0 / 100 against 0 / 0 / 0 is a big pooled gap, but not one the seeds support
     flaky = study.claims(_merged({"heterogeneous": {"ppl": [1.0, 0.0, 1.0], "cpl": [0.0, 0.0, 0.0]}}))
     assert study.claim_table(flaky, "ppl_beats_cpl")[("t", "heterogeneous")] is False

@@ -650,6 +650,8 @@ def claims(merged: dict) -> list[dict]:
     * ``label_acts``: PPL beats each of its ablations (offset-only, one-sample, deterministic);
     * ``one_sample_beats_deterministic``: the earlier "the label helps" comparison, which the one-sample KL can win only
       through a constant of the parameters;
+    * ``offset_beats_deterministic``: the exact KL's constant alone (offset-only) beats the deterministic label, so that
+      a constant of the parameters is enough to produce what PPL gains over PPL-deterministic;
     * ``ppl_beats_cpl``, ``cpl_beats_bc``, ``ppl_beats_bc``;
     * ``dpo_below_bc``: DPO ends below its BC start;
     * per task, ``gap_grows``: PPL - CPL grows from homogeneous to heterogeneous data (Welch over seeds).
@@ -678,7 +680,8 @@ def claims(merged: dict) -> list[dict]:
             bc = [r["success_rate"] for r in m["bc"]["per_seed"]] if "bc" in m else []
             if bc and np.mean(bc) >= BC_CEILING:
                 ceiling.add((task, dataset))
-                for claim in ("label_acts", "one_sample_beats_deterministic", "ppl_beats_cpl", "cpl_beats_bc", "ppl_beats_bc", "dpo_below_bc"):
+                for claim in ("label_acts", "one_sample_beats_deterministic", "offset_beats_deterministic", "ppl_beats_cpl", "cpl_beats_bc",
+                              "ppl_beats_bc", "dpo_below_bc"):
                     out.append({"claim": claim, "task": task, "dataset": dataset, "holds": None,
                                 "evidence": f"BC at the ceiling ({np.mean(bc):.0%} over {len(bc)} seeds): no room to show what a method adds"})
                 continue
@@ -688,6 +691,7 @@ def claims(merged: dict) -> list[dict]:
             out.append({"claim": "label_acts", "task": task, "dataset": dataset, "holds": holds,
                         "evidence": "; ".join(p["evidence"] for p in parts)})
             out.append(judge("one_sample_beats_deterministic", task, dataset, m, "ppl_one_sample", "ppl_deterministic"))
+            out.append(judge("offset_beats_deterministic", task, dataset, m, "ppl_offset_only", "ppl_deterministic"))
             out.append(judge("ppl_beats_cpl", task, dataset, m, "ppl", "cpl"))
             out.append(judge("cpl_beats_bc", task, dataset, m, "cpl", "bc"))
             out.append(judge("ppl_beats_bc", task, dataset, m, "ppl", "bc"))
@@ -709,3 +713,12 @@ def claims(merged: dict) -> list[dict]:
 def claim_table(found: list[dict], claim: str) -> dict[tuple[str, str], bool | None]:
     """``(task, dataset) -> holds`` of one claim from :func:`claims`."""
     return {(c["task"], c["dataset"]): c["holds"] for c in found if c["claim"] == claim}
+
+
+def claim_of(found: list[dict], claim: str, task: str, dataset: str) -> dict:
+    """The one judgement of ``claim`` on ``task`` and ``dataset`` (``"both"`` for ``gap_grows``) in :func:`claims`'s list."""
+    for c in found:
+        if (c["claim"], c["task"], c["dataset"]) == (claim, task, dataset):
+            return c
+    known = sorted({c["claim"] for c in found})
+    raise KeyError(f"no judgement of {claim!r} on {task} / {dataset}; the claims are {known}, on the tasks and datasets that have cells.")
