@@ -41,15 +41,14 @@ STUDIES = {"ppl-study": _ppl_study, "ppl-lift": _ppl_lift, "online (paper-recons
 
 STALE_INPUTS = {f"data/{task}__{dataset}.json" for task, dataset in [
     ("bin-picking-v3", "homogeneous"), ("button-press-v3", "heterogeneous"), ("door-open-v3", "homogeneous"),
-    ("door-open-v3", "heterogeneous"), ("drawer-open-v3", "homogeneous"), ("drawer-open-v3", "heterogeneous"),
-    ("plate-slide-v3", "homogeneous"), ("plate-slide-v3", "heterogeneous"), ("sweep-into-v3", "homogeneous"),
-    ("sweep-into-v3", "heterogeneous")]}
+    ("door-open-v3", "heterogeneous"), ("sweep-into-v3", "homogeneous"), ("sweep-into-v3", "heterogeneous")]}
 """The PPL study's data cells whose hash was already out of date before the move (found by this test on the code just
 before it). They were made while a data cell's config still held the whole study scale, its methods and seeds
 included; since 25ccb73 it holds only what a dataset depends on, so adding a method changed their hash without
 changing them. They are on-demand inputs, part of no merge: a run that needs one makes it again, and its readers stay
 current when the remade record has the same fingerprint (``sweep.input_results``). Remaking one makes this test fail
-until it leaves this set."""
+until it leaves this set (drawer opening's and plate sliding's four were remade with the same fingerprints, 7ee4190 and
+186c754)."""
 
 
 @pytest.mark.parametrize("study", list(STUDIES))
